@@ -1,0 +1,1 @@
+"""The remote side: job intake, perception, DMP decoding, simulation checks, learning, deployment."""

@@ -1,0 +1,1 @@
+"""The operator side: device stream, local model, demonstration encoding, jobs sent over the link."""
