@@ -30,7 +30,8 @@ from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.signal import lfilter
+from scipy.linalg import expm
+from scipy.signal import butter, filtfilt, lfilter
 
 from common import frames
 
@@ -41,6 +42,8 @@ N_DIMS = 6
 ANGLE_DIMS = slice(3, 6)
 DIM_NAMES = ("x", "y", "z", "roll", "pitch", "yaw")
 MIN_SAMPLES = 10
+DEFAULT_DT = 0.01
+DEFAULT_CUTOFF_HZ = 8.0
 _SMALL_AMPLITUDE = 1e-6
 
 
@@ -91,8 +94,6 @@ def _filter_coefficients(dt: float, duration: float, p: DmpParameters) -> tuple[
     a_cont = np.array([[0.0, 1.0], [-p.alpha * p.beta / tau**2, -p.alpha / tau]])
     b_cont = np.array([0.0, 1.0 / tau**2])
     # Exact ZOH discretisation through the augmented matrix exponential.
-    from scipy.linalg import expm
-
     aug = np.zeros((3, 3))
     aug[:2, :2] = a_cont
     aug[:2, 2] = b_cont
@@ -200,7 +201,9 @@ class Dmp:
         """
         w = self.weights if weights is None else _check_weights(weights, self.n_basis, batched=False)
         g = None if goal is None else _check_pose("goal", goal)
-        poses = self.rollout_batch(w[None], goals=None if g is None else g[None], start=start, duration=duration)
+        poses = self.rollout_batch(
+            w[None], goals=None if g is None else g[None], start=start, duration=duration
+        )
         return self.times(duration), poses[0]
 
     def rollout_batch(
@@ -322,17 +325,22 @@ def fit(
     poses: ArrayLike,
     n_basis: int = 50,
     *,
-    dt: float | None = None,
+    dt: float = DEFAULT_DT,
+    cutoff_hz: float | None = DEFAULT_CUTOFF_HZ,
     formulation: Formulation = "shape",
     regularization: float = 1e-8,
     params: DmpParameters | None = None,
 ) -> Dmp:
     """Fit six DMPs to one demonstration in one shot.
 
-    ``times`` ``(N,)`` strictly increasing seconds; ``poses`` ``(N, 6)``. Angles are unwrapped, the demo
-    is resampled to a uniform grid of step ``dt`` (default: its median step, clipped to [1 ms, 20 ms]),
-    derivatives are taken by finite differences, and the weights solve a ridge-regularised global least
-    squares problem per dimension (``regularization`` relative to the mean diagonal of ``ΦᵀΦ``).
+    ``times`` ``(N,)`` strictly increasing seconds (any spacing, e.g. a device stream); ``poses``
+    ``(N, 6)``. Angles are unwrapped; the demo is put on a uniform grid at its own median step and
+    low-passed without phase lag (2nd-order Butterworth, forward and backward) at ``cutoff_hz``, because
+    the forcing target needs the second derivative and a tremor of a fraction of a millimetre at 1 kHz
+    otherwise dominates it (human reaching has little content above a few Hz; ``None`` disables the
+    filter). It is then resampled to the roll-out step ``dt``, derivatives are taken by finite
+    differences, and the weights solve a ridge-regularised global least-squares problem per dimension
+    (``regularization`` relative to the mean diagonal of ``ΦᵀΦ``).
     """
     t = np.asarray(times, dtype=float)
     y = np.asarray(poses, dtype=float)
@@ -355,17 +363,20 @@ def fit(
         raise ValueError(f"formulation must be 'shape' or 'scaled', got {formulation!r}")
     p = replace(params or DmpParameters(), formulation=formulation)
 
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
+    if cutoff_hz is not None and not (math.isfinite(cutoff_hz) and cutoff_hz > 0):
+        raise ValueError(f"cutoff_hz must be positive or None, got {cutoff_hz!r}")
     t = t - t[0]
     duration = float(t[-1])
+    if dt > duration:
+        raise ValueError(f"dt ({dt} s) must not exceed the demonstration's duration ({duration} s)")
     y = y.copy()
     y[:, ANGLE_DIMS] = np.unwrap(y[:, ANGLE_DIMS], axis=0)
-    step = float(np.median(np.diff(t))) if dt is None else float(dt)
-    step = min(max(step, 1e-3), 0.02) if dt is None else step
-    if not (math.isfinite(step) and 0 < step <= duration):
-        raise ValueError(f"dt must be positive and at most the demo duration, got {dt!r}")
-    grid = np.linspace(0.0, duration, max(round(duration / step), 1) + 1)
+    t, y = _smooth(t, y, cutoff_hz)
+    grid = np.linspace(0.0, duration, max(round(duration / dt), 1) + 1)
     step = float(grid[1] - grid[0])
-    yr = np.stack([np.interp(grid, t, y[:, d]) for d in range(N_DIMS)], axis=1)
+    yr = _interp(grid, t, y)
     yd = np.gradient(yr, step, axis=0, edge_order=2)
     ydd = np.gradient(yd, step, axis=0, edge_order=2)
 
@@ -386,6 +397,27 @@ def fit(
         params=p,
         demo_amplitude=g - y0,
     )
+
+
+def _interp(grid: Array, t: Array, y: Array) -> Array:
+    return np.stack([np.interp(grid, t, y[:, d]) for d in range(y.shape[1])], axis=1)
+
+
+def _smooth(t: Array, y: Array, cutoff_hz: float | None) -> tuple[Array, Array]:
+    """The demo on a uniform grid at its median step, low-passed at ``cutoff_hz`` without phase lag,
+    with its first and last samples kept."""
+    step = max(float(np.median(np.diff(t))), 1e-4)
+    grid = np.linspace(0.0, float(t[-1]), max(round(float(t[-1]) / step), 1) + 1)
+    yu = _interp(grid, t, y)
+    nyquist = 0.5 / float(grid[1] - grid[0])
+    if cutoff_hz is None or cutoff_hz >= 0.9 * nyquist or grid.size <= 3 * 3:
+        return grid, yu
+    b, a = butter(2, cutoff_hz / nyquist)
+    smooth = filtfilt(b, a, yu, axis=0)
+    # Keep the demonstrated start and end poses exactly (they are the movement's start and goal): a
+    # linear correction adds no acceleration.
+    ramp = (grid / grid[-1])[:, None]
+    return grid, smooth + (yu[0] - smooth[0]) * (1.0 - ramp) + (yu[-1] - smooth[-1]) * ramp
 
 
 def _require_finite(name: str, a: Array) -> None:
