@@ -27,6 +27,7 @@ slow: $(STAMP)
 	$(PY) -m pytest -m slow
 
 bench: $(STAMP)
+	$(PY) -m pip install -q -e '.[test,bench]'
 	$(PY) bench/dmp.py
 	$(PY) bench/sim.py
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 from typing import Literal
 
 import numpy as np
@@ -312,12 +313,24 @@ class Dmp:
 
 def _forced_response(w: Array, t: Array, duration: float, n_basis: int, p: DmpParameters) -> Array:
     """Trajectory offsets ``(R, N)`` caused by forcing with weights ``w`` ``(R, K)`` from rest."""
-    dt = float(t[1] - t[0]) if len(t) > 1 else duration
+    basis_t, b, a = _forcing_system(len(t), float(t[-1] - t[0]), duration, n_basis, p)
+    return lfilter(b, a, w @ basis_t, axis=-1)
+
+
+@lru_cache(maxsize=64)
+def _forcing_system(
+    n: int, span: float, duration: float, n_basis: int, p: DmpParameters
+) -> tuple[Array, ...]:
+    """The mid-step basis ``(K, N)`` and filter coefficients for one time grid, cached because the
+    learners roll out the same grid thousands of times (read-only arrays)."""
+    dt = span / (n - 1) if n > 1 else duration
     c, h = basis_centres(n_basis, p.alpha_s)
-    mid = np.minimum(t + 0.5 * dt, duration)
-    force = w @ features(phase(mid, duration, p.alpha_s), c, h).T  # (R, N)
+    mid = np.minimum(np.linspace(0.0, span, n) + 0.5 * dt, duration)
+    basis_t = np.ascontiguousarray(features(phase(mid, duration, p.alpha_s), c, h).T)
     b, a = _filter_coefficients(dt, duration, p)
-    return lfilter(b, a, force, axis=-1)
+    for arr in (basis_t, b, a):
+        arr.flags.writeable = False
+    return basis_t, b, a
 
 
 def fit(
