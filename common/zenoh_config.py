@@ -33,6 +33,10 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validat
 
 from common.settings import SettingsError
 
+INPUT_ENDPOINT: Final = "tcp/127.0.0.1:7461"
+"""Default endpoint of the operator site's domain (the input station listens on it)."""
+AVATAR_ENDPOINT: Final = "tcp/127.0.0.1:7471"
+"""Default endpoint of the remote site's domain (the avatar station listens on it)."""
 BASE_TIMEOUT_MS: Final = 10_000
 """Zenoh's default open/accept timeout and lease; we never go below it."""
 OPEN_FACTOR: Final = 7.0
