@@ -1,0 +1,3 @@
+from netem.cli import main
+
+raise SystemExit(main())
