@@ -1,0 +1,340 @@
+"""Batched grasp roll-outs in the grasp scene, natively, with the grasp outcome measured by sensors.
+
+A roll-out is: the reach (a 6-D tool-point trajectory, e.g. a DMP roll-out, sampled at step ``dt``), then
+the hand closes, holds, lifts the object straight up and holds it there (:class:`GraspTiming`). The whole
+control sequence (grip → actuator controls, and the mocap pose) is precomputed and replayed by
+``mujoco.rollout`` with ``control_spec = CTRL | MOCAP_POS | MOCAP_QUAT`` on a pool of threads, one
+``MjData`` per thread. Contacts are counted by the scene's contact sensors inside MuJoCo; Python only
+reduces the recorded ``sensordata`` with array operations.
+
+:func:`simulate_reference` runs the same inputs through a plain Python ``mj_step`` loop; the native path
+must equal it exactly (tests check this).
+
+Outcome (:class:`GraspResult`, one entry per roll-out):
+
+- ``fingers``: the most distinct fingers in simultaneous contact with the object during closing and
+  lifting (what ``Φ = 1 − N_fingers / 5`` counts);
+- ``fingers_end``/``contacts_end``: fingers in contact at the last step;
+- ``lift``: the object's rise from its initial height at the end; ``displacement``: its horizontal travel;
+- ``max_table_force``: the largest net hand–table contact force over the roll-out (newtons);
+- ``success``: lifted by at least ``LIFT_SUCCESS``, held by the thumb and at least one finger at the end,
+  and ``max_table_force ≤ TABLE_FORCE_LIMIT``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import mujoco
+import mujoco.rollout
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from common import frames
+from common.cost import TABLE_FORCE_LIMIT
+from common.scene import FINGERS, Scene
+
+Array = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+CONTROL_SPEC = int(
+    mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_MOCAP_POS | mujoco.mjtState.mjSTATE_MOCAP_QUAT
+)
+LIFT_SUCCESS = 0.03
+# TABLE_FORCE_LIMIT (common.cost, 25 N): a grasp that presses the hand into the table harder is not valid.
+# The scripted grasps do not touch the table at all; a goal driven 2 cm into it exceeds the limit (tests).
+THUMB = FINGERS.index("thumb")
+
+
+@dataclass(frozen=True)
+class GraspTiming:
+    """The grasp after the reach: close the hand, hold, lift, hold (seconds and metres).
+
+    Defaults make a 4 s roll-out out of a 2 s reach: 0.6 s close, 0.2 s hold, 0.8 s lift by 10 cm,
+    0.4 s hold at the top.
+    """
+
+    close_duration: float = 0.6
+    hold_duration: float = 0.2
+    lift_height: float = 0.10
+    lift_duration: float = 0.8
+    settle_duration: float = 0.4
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if not (isinstance(value, int | float) and math.isfinite(value)):
+                raise ValueError(f"GraspTiming.{f.name} must be a finite number, got {value!r}")
+        for name in ("close_duration", "lift_duration"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"GraspTiming.{name} must be positive, got {getattr(self, name)!r}")
+        for name in ("hold_duration", "settle_duration", "lift_height"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"GraspTiming.{name} must not be negative, got {getattr(self, name)!r}")
+
+    @property
+    def duration(self) -> float:
+        return self.close_duration + self.hold_duration + self.lift_duration + self.settle_duration
+
+
+@dataclass(frozen=True)
+class GraspResult:
+    """Per-roll-out outcome, struct of arrays (length B). See the module docstring."""
+
+    fingers: IntArray
+    fingers_end: IntArray
+    contacts_end: BoolArray
+    lift: Array
+    displacement: Array
+    max_table_force: Array
+    max_object_force: Array
+    success: BoolArray
+    object_start: Array
+    object_end: Array
+
+    def __len__(self) -> int:
+        return int(self.fingers.shape[0])
+
+    def row(self, i: int) -> dict[str, object]:
+        """Roll-out ``i`` as plain Python values (for logs and JSON)."""
+        return {
+            "success": bool(self.success[i]),
+            "fingers": int(self.fingers[i]),
+            "fingers_end": int(self.fingers_end[i]),
+            "contacts_end": {f: bool(c) for f, c in zip(FINGERS, self.contacts_end[i], strict=True)},
+            "lift": float(self.lift[i]),
+            "displacement": float(self.displacement[i]),
+            "max_table_force": float(self.max_table_force[i]),
+            "max_object_force": float(self.max_object_force[i]),
+        }
+
+
+@dataclass(frozen=True)
+class Episode:
+    """The precomputed inputs of a batch: initial states ``(B, nstate)`` and per-step controls
+    ``(B, nstep, 12)`` (actuator controls, mocap position, mocap quaternion), and the first step of the
+    closing phase."""
+
+    initial_state: Array
+    control: Array
+    close_step: int
+
+    @property
+    def nstep(self) -> int:
+        return int(self.control.shape[1])
+
+
+def build_episode(
+    scene: Scene,
+    trajectories: ArrayLike,
+    dt: float,
+    timing: GraspTiming | None = None,
+    object_poses: ArrayLike | None = None,
+) -> Episode:
+    """Turn reach trajectories ``(B, N, 6)`` at step ``dt`` into the controls of whole roll-outs.
+
+    The reach is resampled to the physics step (linear interpolation of the pose; the step-``k`` command
+    is the pose at the end of step ``k``); the hand then stays at the last reach pose while the grip
+    ramps from open to closed, holds, rises by ``lift_height`` along world ``z`` (minimum jerk) and holds.
+    ``object_poses`` ``(B, 6)`` places the target object per roll-out (default: the scene's pose).
+    """
+    timing = timing or GraspTiming()
+    traj = _check_trajectories(trajectories)
+    step = _check_dt(dt, traj.shape[1])
+    b = traj.shape[0]
+    h = float(scene.model.opt.timestep)
+    reach = _resample(traj, step, h)
+    n_reach = reach.shape[1]
+    grip, lift = _grasp_profiles(timing, h)
+    after = np.repeat(reach[:, -1:, :], grip.shape[0], axis=1)
+    after[:, :, 2] += lift[None, :]
+    poses = np.concatenate([reach, after], axis=1)
+    grips = np.concatenate([np.zeros(n_reach), grip])
+    control = np.empty((b, poses.shape[1], scene.nu + 7))
+    control[:, :, : scene.nu] = scene.grip_to_ctrl(grips)[None]
+    control[:, :, scene.nu : scene.nu + 3] = poses[:, :, :3]
+    control[:, :, scene.nu + 3 :] = frames.euler_to_quat(poses[:, :, 3:6])
+    objs = None if object_poses is None else _check_object_poses(object_poses, b)
+    state0 = scene.initial_states(traj[:, 0, :], objs)
+    return Episode(initial_state=state0, control=control, close_step=n_reach)
+
+
+class GraspSimulator:
+    """Runs batches of grasp roll-outs in one scene with a pool of ``nthread`` threads.
+
+    Build it once and reuse it (a farm worker keeps one): the model, the per-thread ``MjData`` and the
+    thread pool live as long as the simulator. Use as a context manager or call :meth:`close`.
+    """
+
+    def __init__(self, scene: Scene, nthread: int = 1) -> None:
+        if not isinstance(nthread, int) or nthread < 1:
+            raise ValueError(f"nthread must be a positive integer, got {nthread!r}")
+        self.scene = scene
+        self.nthread = nthread
+        self._data = [mujoco.MjData(scene.model) for _ in range(nthread)]
+        self._pool: mujoco.rollout.Rollout | None = mujoco.rollout.Rollout(
+            nthread=nthread if nthread > 1 else 0
+        )
+
+    def __enter__(self) -> GraspSimulator:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Stop the thread pool; the simulator refuses further use."""
+        if self._pool is not None:
+            self._pool.close()
+            self._pool = None
+
+    def run(
+        self,
+        trajectories: ArrayLike,
+        dt: float,
+        timing: GraspTiming | None = None,
+        object_poses: ArrayLike | None = None,
+    ) -> GraspResult:
+        """Simulate reach trajectories ``(B, N, 6)`` (step ``dt``) followed by the grasp; see
+        :func:`build_episode` for the arguments."""
+        episode = build_episode(self.scene, trajectories, dt, timing, object_poses)
+        sensordata, _ = self.rollout(episode)
+        return evaluate(self.scene, sensordata, episode.close_step)
+
+    def rollout(self, episode: Episode, *, with_states: bool = False) -> tuple[Array, Array | None]:
+        """The raw native roll-out: ``sensordata`` ``(B, nstep, nsensordata)`` and, if asked, the full
+        physics states ``(B, nstep, nstate)`` (large: only for tests and rendering)."""
+        if self._pool is None:
+            raise RuntimeError("this GraspSimulator is closed")
+        m = self.scene.model
+        b, n = episode.control.shape[:2]
+        sensordata = np.empty((b, n, m.nsensordata))
+        states = np.empty((b, n, self.scene.nstate)) if with_states else None
+        self._pool.rollout(
+            [m] * b,
+            self._data,
+            np.ascontiguousarray(episode.initial_state),
+            np.ascontiguousarray(episode.control),
+            control_spec=CONTROL_SPEC,
+            skip_checks=True,
+            nstep=n,
+            state=states,
+            sensordata=sensordata,
+            chunk_size=max(1, b // (self.nthread * 4)) if self.nthread > 1 else None,
+        )
+        return sensordata, states
+
+
+def simulate_reference(
+    scene: Scene, episode: Episode, *, with_states: bool = False
+) -> tuple[Array, Array | None]:
+    """The same roll-outs as :meth:`GraspSimulator.rollout`, in a plain sequential Python ``mj_step`` loop."""
+    m = scene.model
+    d = mujoco.MjData(m)
+    b, n = episode.control.shape[:2]
+    sensordata = np.empty((b, n, m.nsensordata))
+    states = np.empty((b, n, scene.nstate)) if with_states else None
+    full = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    for r in range(b):
+        mujoco.mj_resetData(m, d)
+        mujoco.mj_setState(m, d, episode.initial_state[r], full)
+        for t in range(n):
+            mujoco.mj_setState(m, d, episode.control[r, t], CONTROL_SPEC)
+            mujoco.mj_step(m, d)
+            sensordata[r, t] = d.sensordata
+            if states is not None:
+                mujoco.mj_getState(m, d, states[r, t], full)
+    return sensordata, states
+
+
+def evaluate(scene: Scene, sensordata: Array, close_step: int) -> GraspResult:
+    """Reduce recorded sensor data ``(B, nstep, nsensordata)`` to the grasp outcome."""
+    contacts = sensordata[:, :, scene.finger_contact_adr] > 0  # (B, nstep, 5)
+    fingers = contacts[:, close_step:, :].sum(axis=-1).max(axis=-1)
+    end = contacts[:, -1, :]
+    adr = scene.table_force_adr
+    table = np.linalg.norm(sensordata[:, :, adr : adr + 3], axis=-1).max(axis=-1)
+    adr = scene.object_force_adr
+    push = np.linalg.norm(sensordata[:, :, adr : adr + 3], axis=-1).max(axis=-1)
+    pos = sensordata[:, :, scene.object_pos_adr : scene.object_pos_adr + 3]
+    start, stop = pos[:, 0, :], pos[:, -1, :]
+    lift = stop[:, 2] - start[:, 2]
+    others = np.delete(end, THUMB, axis=-1).any(axis=-1)
+    success = (lift >= LIFT_SUCCESS) & end[:, THUMB] & others & (table <= TABLE_FORCE_LIMIT)
+    return GraspResult(
+        fingers=fingers.astype(np.int64),
+        fingers_end=end.sum(axis=-1).astype(np.int64),
+        contacts_end=end,
+        lift=lift,
+        displacement=np.linalg.norm(stop[:, :2] - start[:, :2], axis=-1),
+        max_table_force=table,
+        max_object_force=push,
+        success=success,
+        object_start=start,
+        object_end=stop,
+    )
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+def _grasp_profiles(timing: GraspTiming, h: float) -> tuple[Array, Array]:
+    """Grip ``(M,)`` and lift offset ``(M,)`` for every physics step after the reach."""
+    n_close = max(round(timing.close_duration / h), 1)
+    n_hold = round(timing.hold_duration / h)
+    n_lift = max(round(timing.lift_duration / h), 1)
+    n_settle = round(timing.settle_duration / h)
+    ramp = np.arange(1, n_close + 1) / n_close
+    grip = np.concatenate([ramp, np.ones(n_hold + n_lift + n_settle)])
+    rise = timing.lift_height * min_jerk(np.arange(1, n_lift + 1) / n_lift)
+    lift = np.concatenate([np.zeros(n_close + n_hold), rise, np.full(n_settle, timing.lift_height)])
+    return grip, lift
+
+
+def min_jerk(s: ArrayLike) -> Array:
+    """The minimum-jerk profile ``10 s³ − 15 s⁴ + 6 s⁵`` on ``s ∈ [0, 1]``."""
+    s = np.clip(np.asarray(s, dtype=float), 0.0, 1.0)
+    return s**3 * (10.0 - 15.0 * s + 6.0 * s**2)
+
+
+def _resample(traj: Array, dt: float, h: float) -> Array:
+    """Poses at the end of each physics step of the reach, ``(B, n_reach, 6)``."""
+    duration = dt * (traj.shape[1] - 1)
+    n = max(round(duration / h), 1)
+    t = np.minimum(np.arange(1, n + 1) * h, duration)
+    grid = np.arange(traj.shape[1]) * dt
+    idx = np.clip(np.searchsorted(grid, t, side="right") - 1, 0, traj.shape[1] - 2)
+    w = ((t - grid[idx]) / dt)[None, :, None]
+    return traj[:, idx, :] * (1.0 - w) + traj[:, idx + 1, :] * w
+
+
+def _check_trajectories(trajectories: ArrayLike) -> Array:
+    a = np.asarray(trajectories, dtype=float)
+    if a.ndim != 3 or a.shape[2] != 6 or a.shape[0] < 1 or a.shape[1] < 2:
+        raise ValueError(
+            f"trajectories must have shape (B, N, 6) with B ≥ 1 and N ≥ 2 (x, y, z, roll, pitch, yaw), "
+            f"got {a.shape}"
+        )
+    if not np.all(np.isfinite(a)):
+        bad = np.argwhere(~np.isfinite(a))[0]
+        raise ValueError(
+            f"trajectories contain NaN or infinite values (first at roll-out {bad[0]}, step {bad[1]})"
+        )
+    return a
+
+
+def _check_dt(dt: float, n: int) -> float:
+    if not (isinstance(dt, int | float | np.floating) and math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}")
+    if dt * (n - 1) > 60.0:
+        raise ValueError(f"the reach lasts {dt * (n - 1):.1f} s; more than 60 s is not a grasp reach")
+    return float(dt)
+
+
+def _check_object_poses(object_poses: ArrayLike, b: int) -> Array:
+    a = np.asarray(object_poses, dtype=float)
+    if a.shape != (b, 6):
+        raise ValueError(f"object_poses must have shape ({b}, 6) to match the trajectories, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError("object_poses contain NaN or infinite values")
+    return a
