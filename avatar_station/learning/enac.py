@@ -9,9 +9,10 @@ Each roll-out executes the mean trajectory plus independent Gaussian noise at ev
     [w; b]  = argmin Σ_k (ψ_kᵀ w + b − R_k)² + λ ‖w‖²      b the baseline, not penalised
 
 Solved by centring ``ψ`` and ``R`` (which fits ``b``) and the dual ridge form
-``w = Ψ_cᵀ (Ψ_c Ψ_cᵀ + λ I)⁻¹ R_c``, with ``λ = ridge · trace(Ψ_c Ψ_cᵀ)/B``: with 7–9 roll-outs and
-``6 K`` parameters the regression is under-determined, and the ridge makes it the minimum-norm fit
-(large ``ridge`` tends to the plain likelihood-ratio gradient).
+``w = Ψ_cᵀ (Ψ_c Ψ_cᵀ + λ I)⁻¹ R_c`` (the primal form when roll-outs outnumber parameters), with
+``λ = ridge · trace(Ψ_c Ψ_cᵀ)/B``: with 7–9 roll-outs and ``6 K`` parameters the regression is
+under-determined, and the ridge makes it the minimum-norm fit (a large ``ridge`` tends to the plain
+likelihood-ratio gradient).
 
 Step-size rule: ``θ ← θ + α w`` with ``α`` such that the mean trajectory moves by at most ``step`` times
 the current action noise ``σ_d`` (the smallest among the roll-outs, i.e. the newest) in any explored
@@ -73,12 +74,14 @@ def enac_gradient(
     y = -total_costs(rollouts, costs, basis)
     x_mean, y_mean = x.mean(axis=0), float(y.mean())
     xc, yc = x - x_mean, y - y_mean
-    gram = xc @ xc.T
-    scale = float(np.trace(gram)) / rollouts.count
+    scale = float(np.sum(xc**2)) / rollouts.count  # trace(Ψ_c Ψ_cᵀ) / B
     if not scale > 0:
         return np.zeros_like(policy.weights), y_mean
-    coef = np.linalg.solve(gram + settings.ridge * scale * np.eye(rollouts.count), yc)
-    w = xc.T @ coef
+    lam = settings.ridge * scale
+    if x.shape[0] <= x.shape[1]:  # dual form: a B × B system (the usual case, B ≪ 6K)
+        w = xc.T @ np.linalg.solve(xc @ xc.T + lam * np.eye(x.shape[0]), yc)
+    else:
+        w = np.linalg.solve(xc.T @ xc + lam * np.eye(x.shape[1]), xc.T @ yc)
     return w.reshape(policy.weights.shape), y_mean - float(x_mean @ w)
 
 

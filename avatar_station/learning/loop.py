@@ -268,7 +268,9 @@ class LearningLoop:
         seeds = self._rng.integers(0, 2**32, size=1 + n_new, dtype=np.int64)
         mean_traj = self.basis.mean_trajectory(self._policy)
         new = self._sample(n_new, gamma, mean_traj)
-        if new.trajectories is not None:
+        if new.count == 0:
+            batch = mean_traj[None]
+        elif new.trajectories is not None:
             batch = np.concatenate([mean_traj[None], new.trajectories])
         else:
             batch = np.concatenate([mean_traj[None], self.basis.trajectories(new.weights, new.goals)])

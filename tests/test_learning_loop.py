@@ -1,0 +1,207 @@
+"""The learning loop: batches and seeds, stopping, reuse, reports, resumable state, bad task output."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+
+from avatar_station.learning import (
+    ExplorationSettings,
+    GoalBounds,
+    LearningLoop,
+    LoopSettings,
+    Pi2Settings,
+    PowerSettings,
+    TaskResult,
+    UpdateReport,
+)
+from avatar_station.learning.viapoint import ViaPointTask, standard_problem
+from common.dmp import Dmp
+
+
+class Recorder:
+    """Wraps a task, recording every call and optionally reporting a ``fingers`` metric."""
+
+    def __init__(self, inner: Any, fingers: bool = False) -> None:
+        self.inner = inner
+        self.fingers = fingers
+        self.calls: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def evaluate(self, times: np.ndarray, trajectories: np.ndarray, seeds: np.ndarray) -> TaskResult:
+        self.calls.append((trajectories.copy(), seeds.copy()))
+        r = self.inner.evaluate(times, trajectories, seeds)
+        if not self.fingers:
+            return r
+        return dataclasses.replace(
+            r, metrics={**r.metrics, "fingers": np.arange(len(seeds), dtype=float) + 2}
+        )
+
+    def goal_bounds(self) -> GoalBounds | None:
+        return self.inner.goal_bounds()
+
+
+@pytest.fixture(scope="module")
+def problem() -> tuple[Dmp, ViaPointTask]:
+    dmp, task = standard_problem()
+    return dmp, dataclasses.replace(task, target_std=0.002)  # seeds matter: per-roll-out via-points
+
+
+def _never(task: ViaPointTask) -> ViaPointTask:
+    return dataclasses.replace(task, tolerance=1e-12)
+
+
+def test_one_task_call_per_update_with_the_mean_first_and_fresh_seeds(problem) -> None:  # type: ignore[no-untyped-def]
+    dmp, task = problem
+    rec = Recorder(_never(task))
+    loop = LearningLoop(dmp, rec, LoopSettings(max_updates=3), seed=11)
+    result = loop.run()
+    assert [c[0].shape[0] for c in rec.calls] == [8, 8, 8, 1]  # the last update only evaluates
+    assert not result.succeeded and result.updates == 3 and loop.done
+    seeds = np.concatenate([c[1] for c in rec.calls])
+    assert seeds.dtype == np.int64 and np.all((seeds >= 0) & (seeds < 2**32))
+    assert len(set(seeds.tolist())) == seeds.size
+    np.testing.assert_array_equal(rec.calls[0][0][0], dmp.rollout()[1])  # row 0: the noise-free DMP
+    np.testing.assert_array_equal(rec.calls[-1][0][0], loop.basis.mean_trajectory(result.policy))
+    h = result.history
+    assert [r.gamma for r in h] == pytest.approx([1.0, 2 / 3, 1 / 3, 0.1])
+    assert [len(r.rollout_costs) for r in h] == [7, 7, 7, 0]
+    assert [len(r.reused_costs) for r in h] == [0, 2, 2, 2]
+    with pytest.raises(RuntimeError, match="finished"):
+        loop.step()
+
+
+def test_reused_rollouts_are_the_best_two_of_the_previous_update(problem) -> None:  # type: ignore[no-untyped-def]
+    dmp, task = problem
+    h = LearningLoop(dmp, _never(task), LoopSettings(max_updates=5), seed=2).run().history
+    for prev, cur in itertools.pairwise(h):
+        pool = sorted(prev.rollout_costs + prev.reused_costs)
+        assert list(cur.reused_costs) == pool[:2]
+        assert cur.best_cost == min(cur.mean_cost, *cur.rollout_costs, *cur.reused_costs)
+
+
+def test_the_dmp_alone_succeeding_means_no_learning(problem) -> None:  # type: ignore[no-untyped-def]
+    dmp, _ = problem
+    mid = dmp.rollout()[1][50, :3]
+    rec = Recorder(ViaPointTask(viapoint=tuple(mid)), fingers=True)
+    seen: list[UpdateReport] = []
+    loop = LearningLoop(dmp, rec, callback=seen.append)
+    result = loop.run()
+    assert result.succeeded and result.updates == 0 and len(rec.calls) == 1
+    np.testing.assert_array_equal(result.policy.weights, dmp.weights)
+    (report,) = seen
+    assert report.update == 0 and report.success and report.gamma == 1.0
+    assert report.fingers == 2.0 and report.metrics["fingers"] == 2.0  # the noise-free row's metric
+    assert report.mean_cost < 0.05 and report.wall_time > 0  # acceleration and control terms only
+    assert len(report.rollout_costs) == 7
+
+
+def test_stops_at_the_first_update_whose_mean_succeeds(problem) -> None:  # type: ignore[no-untyped-def]
+    dmp, task = problem
+    seen: list[UpdateReport] = []
+    result = LearningLoop(dmp, task, callback=seen.append, seed=0).run()
+    assert result.succeeded and seen[-1].success and not any(r.success for r in seen[:-1])
+    assert result.updates == seen[-1].update == len(seen) - 1 > 0
+    assert seen[-1].mean_cost < 0.05 * seen[0].mean_cost
+
+
+def _strip_wall(state: dict[str, Any]) -> dict[str, Any]:
+    s = json.loads(json.dumps(state))
+    for r in s["history"]:
+        r.pop("wall_time")
+    return s
+
+
+@pytest.mark.parametrize(
+    ("algorithm", "exploration"),
+    [
+        ("pi2", ExplorationSettings(learn_goal=True)),
+        ("pibb", ExplorationSettings(learn_goal=True)),
+        ("power", ExplorationSettings(learn_goal=True, shape_mask=(True, True, True, False, False, True))),
+        ("enac", ExplorationSettings()),
+    ],
+)
+def test_resumed_loop_is_bit_identical_to_an_uninterrupted_one(problem, algorithm, exploration) -> None:  # type: ignore[no-untyped-def]
+    dmp, task = problem
+    task = dataclasses.replace(_never(task), bounds=GoalBounds(dmp.goal - 0.01, dmp.goal + 0.01))
+    settings = LoopSettings(algorithm=algorithm, exploration=exploration, max_updates=12)
+    straight = LearningLoop(dmp, task, settings, seed=7)
+    straight.run()
+
+    first = LearningLoop(dmp, task, settings, seed=7)
+    first.run(max_steps=5)
+    wire = json.dumps(first.state(), allow_nan=False)  # what the job store keeps
+    assert msgpack.unpackb(msgpack.packb(first.state())) == first.state()
+    second = LearningLoop.restore(dmp, task, settings, json.loads(wire))
+    assert second.update == 5 and not second.done
+    second.run()
+
+    assert second.policy == straight.policy
+    assert _strip_wall(second.state()) == _strip_wall(straight.state())
+    a = [dataclasses.replace(r, wall_time=0.0) for r in second.history]
+    b = [dataclasses.replace(r, wall_time=0.0) for r in straight.history]
+    assert a == b and len(a) == 13
+
+
+def test_restore_refuses_other_settings_and_malformed_state(problem) -> None:  # type: ignore[no-untyped-def]
+    dmp, task = problem
+    loop = LearningLoop(dmp, task, LoopSettings(max_updates=4), seed=1)
+    loop.step()
+    state = loop.state()
+    with pytest.raises(ValueError, match="different loop settings"):
+        LearningLoop.restore(dmp, task, LoopSettings(max_updates=5), state)
+    with pytest.raises(ValueError, match="format"):
+        LearningLoop.restore(dmp, task, LoopSettings(max_updates=4), {**state, "format": "x"})
+    broken = dict(state)
+    del broken["policy"]
+    with pytest.raises(ValueError, match="malformed"):
+        LearningLoop.restore(dmp, task, LoopSettings(max_updates=4), broken)
+
+
+class BadTask:
+    def __init__(self, mutate: Any) -> None:
+        self.mutate = mutate
+
+    def evaluate(self, times: np.ndarray, trajectories: np.ndarray, seeds: np.ndarray) -> TaskResult:
+        b, n = trajectories.shape[:2]
+        return self.mutate(TaskResult(np.zeros((b, n)), np.ones(b), np.zeros(b, dtype=bool), {}))
+
+    def goal_bounds(self) -> None:
+        return None
+
+
+@pytest.mark.parametrize(
+    ("mutate", "message"),
+    [
+        (lambda r: dataclasses.replace(r, state_costs=np.full_like(r.state_costs, np.nan)), "NaN"),
+        (lambda r: dataclasses.replace(r, terminal_costs=np.append(r.terminal_costs, 1.0)), "terminal_costs"),
+        (lambda r: dataclasses.replace(r, state_costs=r.state_costs[:, 1:]), "state_costs must have shape"),
+        (lambda r: dataclasses.replace(r, success=r.success.astype(float)), "booleans"),
+        (lambda r: dataclasses.replace(r, metrics={"fingers": [1.0]}), "metric 'fingers'"),
+        (lambda r: "nope", "TaskResult"),
+    ],
+)
+def test_bad_task_output_raises_a_clear_error(problem, mutate, message) -> None:  # type: ignore[no-untyped-def]
+    dmp, _ = problem
+    with pytest.raises(ValueError, match=message):
+        LearningLoop(dmp, BadTask(mutate)).step()
+
+
+def test_settings_validation() -> None:
+    with pytest.raises(ValueError, match="algorithm"):
+        LoopSettings(algorithm="sgd")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="takes PowerSettings"):
+        LoopSettings(algorithm="power", learner=Pi2Settings())
+    with pytest.raises(ValueError, match="shape only"):
+        LoopSettings(algorithm="enac", exploration=ExplorationSettings(learn_goal=True))
+    with pytest.raises(ValueError, match="n_rollouts"):
+        LoopSettings(n_rollouts=0)
+    with pytest.raises(ValueError, match="control_cost"):
+        LoopSettings(control_cost=float("nan"))
+    assert isinstance(LoopSettings(algorithm="power").learner, PowerSettings)
+    assert json.loads(json.dumps(LoopSettings().to_plain())) == LoopSettings().to_plain()

@@ -1,0 +1,120 @@
+"""Learning on the analytic via-point task: every learner lowers the cost, goal learning moves the goal
+to where the task needs it, and the goal never leaves its bounds. Seeded, a few seconds in all."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from avatar_station.learning import (
+    ExplorationSettings,
+    GoalBounds,
+    LearningLoop,
+    LoopSettings,
+    TaskResult,
+)
+from avatar_station.learning.viapoint import ViaPointTask, standard_problem
+from common.dmp import Dmp
+
+SEEDS = (0, 1, 2)
+
+
+@pytest.fixture(scope="module")
+def problem() -> tuple[Dmp, ViaPointTask]:
+    dmp, task = standard_problem()  # via-point 5 cm off the demo at mid-time
+    return dmp, dataclasses.replace(task, tolerance=1e-12)  # never "succeeds": run all updates
+
+
+def _curve(dmp: Dmp, task: ViaPointTask, settings: LoopSettings, seed: int, updates: int) -> np.ndarray:
+    h = LearningLoop(dmp, task, settings, seed=seed).run(max_steps=updates + 1).history
+    return np.array([r.mean_cost for r in h])
+
+
+@pytest.mark.parametrize("algorithm", ["pi2", "power"])
+def test_pi2_and_power_cut_the_cost_by_90_percent_within_30_updates(problem, algorithm) -> None:  # type: ignore[no-untyped-def]
+    dmp, task = problem
+    for seed in SEEDS:
+        c = _curve(dmp, task, LoopSettings(algorithm=algorithm), seed, 30)
+        assert c[30] <= 0.1 * c[0], (seed, c[30] / c[0])  # measured 0.023–0.058 over 10 seeds
+
+
+def test_pibb_lowers_the_cost(problem) -> None:  # type: ignore[no-untyped-def]
+    dmp, task = problem
+    for seed in SEEDS:
+        c = _curve(dmp, task, LoopSettings(algorithm="pibb"), seed, 30)
+        assert c[30] <= 0.2 * c[0], (seed, c[30] / c[0])  # measured 0.029–0.063 over 10 seeds
+
+
+def test_enac_lowers_the_cost_slowly(problem) -> None:  # type: ignore[no-untyped-def]
+    """The paper's finding: eNAC is the slowest (and least steady) of the learners."""
+    dmp, task = problem
+    ratios = []
+    for seed in SEEDS:
+        c = _curve(dmp, task, LoopSettings(algorithm="enac"), seed, 30)
+        ratios.append(c[30] / c[0])
+        assert c[30] < 0.8 * c[0], (seed, c[30] / c[0])
+    pi2 = [(lambda c: c[30] / c[0])(_curve(dmp, task, LoopSettings(), s, 30)) for s in SEEDS]
+    assert min(ratios) > max(pi2)  # measured median 0.25 (0.06–0.53) against PI²'s 0.04
+
+
+def _end_target_task(dmp: Dmp, offset: np.ndarray, bounds: GoalBounds | None) -> ViaPointTask:
+    return ViaPointTask(end_target=tuple(dmp.goal[:3] + offset), bounds=bounds)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("algorithm", ["pi2", "pibb"])
+def test_goal_learning_reaches_a_target_off_the_demo_goal(problem, algorithm) -> None:  # type: ignore[no-untyped-def]
+    dmp, _ = problem
+    offset = np.array([0.03, -0.02, -0.03])
+    bounds = GoalBounds(dmp.goal - np.array([0.06, 0.06, 0.06, 0, 0, 0]), dmp.goal + 0.06)
+    task = _end_target_task(dmp, offset, bounds)
+    ex = ExplorationSettings(learn_goal=True)
+    for seed in SEEDS:
+        goals: list[np.ndarray] = []
+        loop = LearningLoop(dmp, task, LoopSettings(algorithm=algorithm, exploration=ex), seed=seed)
+        loop.callback = lambda _r, loop=loop, goals=goals: goals.append(loop.policy.goal)
+        result = loop.run(max_steps=31)
+        assert result.succeeded, seed  # within 5 mm of the target (measured: 8–25 updates)
+        np.testing.assert_allclose(result.policy.goal[:3] - dmp.goal[:3], offset, atol=0.006)
+        assert all(bounds.contains(g) for g in goals)
+
+    # Shape learning alone does not get there: the forcing fades with the phase, so the end pose barely
+    # moves away from the goal (measured: 4.7 cm down to 2.8 cm in 30 updates).
+    shape_only = LearningLoop(dmp, task, LoopSettings(algorithm=algorithm), seed=SEEDS[0]).run(max_steps=31)
+    assert not shape_only.succeeded
+    assert shape_only.history[-1].metrics["end_error"] > 0.02
+
+
+class EndRecorder:
+    """Records where every trajectory of every batch ends (≈ its goal: the DMP has converged by then)."""
+
+    def __init__(self, inner: ViaPointTask) -> None:
+        self.inner = inner
+        self.ends: list[np.ndarray] = []
+
+    def evaluate(self, times: np.ndarray, trajectories: np.ndarray, seeds: np.ndarray) -> TaskResult:
+        self.ends.append(trajectories[:, -1].copy())
+        return self.inner.evaluate(times, trajectories, seeds)
+
+    def goal_bounds(self) -> GoalBounds | None:
+        return self.inner.goal_bounds()
+
+
+@pytest.mark.parametrize("algorithm", ["pi2", "pibb", "power"])
+def test_goal_stays_within_bounds_when_the_target_lies_outside(problem, algorithm) -> None:  # type: ignore[no-untyped-def]
+    """The target is 3 cm below the demo goal, the bound 1 cm: sampled and learned goals stop at it."""
+    dmp, _ = problem
+    lower = dmp.goal - np.array([0.05, 0.05, 0.01, 0, 0, 0])
+    upper = dmp.goal + np.array([0.05, 0.05, 0.05, 0, 0, 0])
+    bounds = GoalBounds(lower, upper)
+    rec = EndRecorder(_end_target_task(dmp, np.array([0.03, -0.02, -0.03]), bounds))
+    ex = ExplorationSettings(learn_goal=True, shape_mask=(False,) * 6)
+    loop = LearningLoop(dmp, rec, LoopSettings(algorithm=algorithm, exploration=ex), seed=3)
+    result = loop.run(max_steps=40)
+    ends = np.concatenate(rec.ends)
+    assert np.all(ends[:, :3] >= lower[:3] - 1e-4) and np.all(ends[:, :3] <= upper[:3] + 1e-4)
+    assert ends[:, 2].min() < lower[2] + 1e-4  # exploration did press against the bound
+    assert bounds.contains(result.policy.goal)
+    assert result.policy.goal[2] == pytest.approx(lower[2], abs=0.002)
+    np.testing.assert_allclose(result.policy.goal[:2] - dmp.goal[:2], [0.03, -0.02], atol=0.01)
