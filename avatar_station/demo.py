@@ -1,0 +1,266 @@
+"""The first end-to-end demo: demonstrate a grasp, encode it as DMPs, move the object, decode, simulate.
+
+``python -m avatar_station.demo [--object box|cylinder|cube] [--shift DX DY] [--render FILE.png] [--json]``
+
+1. The scripted operator demonstrates a top grasp of the object at its default pose (the input station's
+   local model).
+2. The reach (up to the grip starting to close) is encoded as six DMPs; the rest becomes a grasp timing.
+3. The object is moved by ``--shift`` (metres, x and y); the DMP is decoded with the goal transform
+   (the demonstrated goal re-expressed in the object's new frame), or without it (``--no-transform``).
+4. The decoded trajectory is simulated in the world where the object now stands, and the outcome (fingers
+   in contact, lift, table force, cost) is printed; ``--json`` prints exactly one JSON object instead.
+5. ``--render FILE.png`` saves an offscreen picture of the final grasp (``MUJOCO_GL=egl`` on a headless
+   machine; it is the default here when unset).
+
+Exit status: 0 when the grasp succeeds, 1 when it fails, 2 on bad arguments.
+"""
+
+from __future__ import annotations
+
+import os
+
+# Offscreen rendering needs its GL backend chosen before MuJoCo is imported; EGL works headless.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import argparse
+import json
+import logging
+import struct
+import sys
+import zlib
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import mujoco
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from common import dmp
+from common.cost import CostTerms, rollout_cost
+from common.operator import scripted_demonstration, split_demonstration
+from common.scene import OBJECT_KINDS, Scene, build_scene, resolve_object
+from common.sim import Episode, GraspResult, GraspSimulator, GraspTiming, build_episode, evaluate
+
+log = logging.getLogger(__name__)
+Array = NDArray[np.float64]
+IMAGE_SIZE = (480, 640)  # rows, columns
+
+
+@dataclass(frozen=True)
+class DemoOutcome:
+    """What one demo run did and measured."""
+
+    target: str
+    shift: tuple[float, float]
+    transform: bool
+    demo_pose: Array
+    object_pose: Array
+    goal: Array
+    result: GraspResult
+    cost: CostTerms
+    render: Path | None = None
+
+    @property
+    def success(self) -> bool:
+        return bool(self.result.success[0])
+
+    def to_json(self) -> dict[str, object]:
+        """A JSON-ready summary: ``success``, ``fingers``, ``lifted`` (metres), ``cost`` (total) and more."""
+        row = self.result.row(0)
+        return {
+            "object": self.target,
+            "shift": list(self.shift),
+            "goal_transform": self.transform,
+            "success": row["success"],
+            "fingers": row["fingers"],
+            "fingers_end": row["fingers_end"],
+            "contacts_end": row["contacts_end"],
+            "lifted": round(float(row["lift"]), 4),
+            "displacement": round(float(row["displacement"]), 4),
+            "max_table_force": round(float(row["max_table_force"]), 2),
+            "max_object_force": round(float(row["max_object_force"]), 2),
+            "cost": round(float(self.cost.total[0]), 5),
+            "cost_terms": {k: round(v, 5) for k, v in self.cost.row(0).items()},
+            "demo_object_pose": _rounded(self.demo_pose),
+            "object_pose": _rounded(self.object_pose),
+            "goal": _rounded(self.goal),
+            "render": None if self.render is None else str(self.render),
+        }
+
+
+@dataclass(frozen=True)
+class Demonstrated:
+    """A demonstration as the avatar receives it: the scene it was given in, the DMP of its reach, the
+    grasp timing of the rest, and the object's pose at demo time."""
+
+    scene: Scene
+    policy: dmp.Dmp
+    timing: GraspTiming
+    demo_pose: Array
+
+
+def demonstrate(target: str = "box") -> Demonstrated:
+    """The scripted operator grasps ``target`` at its default pose; the reach is encoded as DMPs."""
+    scene = build_scene(target)
+    demo_pose = scene.target_pose
+    times, poses, timing = split_demonstration(scripted_demonstration(scene.target, demo_pose))
+    return Demonstrated(scene, dmp.fit(times, poses), timing, demo_pose)
+
+
+def decode(demo: Demonstrated, object_pose: ArrayLike, *, transform: bool = True) -> Array:
+    """The reach ``(N, 6)`` for the object at ``object_pose``: the goal moved with the object (or not)."""
+    policy = demo.policy
+    start, goal = policy.retarget(demo.demo_pose, object_pose) if transform else (policy.start, policy.goal)
+    return policy.rollout(start=start, goal=goal)[1]
+
+
+def run_demo(
+    target: str = "box",
+    shift: Sequence[float] = (0.0, 0.0),
+    *,
+    transform: bool = True,
+    render: str | Path | None = None,
+) -> DemoOutcome:
+    """Demonstrate, encode, shift the object by ``shift`` (x, y metres), decode, simulate (and render)."""
+    dx, dy = _check_shift(shift)
+    demo = demonstrate(resolve_object(target))
+    scene, policy = demo.scene, demo.policy
+    object_pose = demo.demo_pose + np.array([dx, dy, 0.0, 0.0, 0.0, 0.0])
+    trajectory = decode(demo, object_pose, transform=transform)
+    episode = build_episode(scene, trajectory[None], policy.dt, demo.timing, object_pose[None])
+    with GraspSimulator(scene) as simulator:
+        sensordata, states = simulator.rollout(episode, with_states=render is not None)
+    result = evaluate(scene, sensordata, episode.close_step)
+    cost = rollout_cost(
+        trajectory[None],
+        policy.dt,
+        result.fingers,
+        result.max_table_force,
+        weights=policy.weights[None],
+        features=policy.features(),
+    )
+    path = None
+    if render is not None:
+        assert states is not None
+        path = render_final(scene, episode, states[0, -1], Path(render))
+    goal = policy.retarget(demo.demo_pose, object_pose)[1] if transform else policy.goal.copy()
+    return DemoOutcome(
+        scene.target, (dx, dy), transform, demo.demo_pose, object_pose, goal, result, cost, path
+    )
+
+
+def render_final(scene: Scene, episode: Episode, state: Array, path: Path) -> Path:
+    """Save a PNG of the scene in ``state`` (the last step of ``episode``), looking at the target."""
+    model = scene.model
+    data = mujoco.MjData(model)
+    mujoco.mj_setState(model, data, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    mujoco.mj_setState(
+        model,
+        data,
+        episode.control[0, -1],
+        mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_MOCAP_POS | mujoco.mjtState.mjSTATE_MOCAP_QUAT,
+    )
+    mujoco.mj_forward(model, data)
+    camera = mujoco.MjvCamera()
+    camera.lookat[:] = data.xpos[scene.object_body_id]
+    camera.distance, camera.azimuth, camera.elevation = 0.6, 130.0, -22.0
+    with mujoco.Renderer(model, *IMAGE_SIZE) as renderer:
+        renderer.update_scene(data, camera)
+        pixels = renderer.render()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(_png(pixels))
+    return path
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """The command line; returns the exit status (0 success, 1 failed grasp, 2 bad arguments)."""
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        outcome = run_demo(args.object, args.shift, transform=not args.no_transform, render=args.render)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(outcome.to_json()))
+    else:
+        print(_summary(outcome))
+    return 0 if outcome.success else 1
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m avatar_station.demo", description=__doc__.splitlines()[0])
+    p.add_argument("--object", default="box", choices=OBJECT_KINDS, help="the object to grasp (default box)")
+    p.add_argument(
+        "--shift",
+        nargs=2,
+        type=float,
+        default=(0.0, 0.0),
+        metavar=("DX", "DY"),
+        help="move the object by DX, DY metres after the demonstration",
+    )
+    p.add_argument(
+        "--no-transform", action="store_true", help="decode without moving the goal with the object"
+    )
+    p.add_argument("--render", metavar="FILE.png", help="save a picture of the final grasp")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
+    return p
+
+
+def _summary(o: DemoOutcome) -> str:
+    j = o.to_json()
+    contacts = ", ".join(f for f, c in j["contacts_end"].items() if c) or "none"  # type: ignore[union-attr]
+    lines = [
+        f"object        {o.target} moved by ({o.shift[0]:+.3f}, {o.shift[1]:+.3f}) m "
+        f"({'goal moved with it' if o.transform else 'goal not transformed'})",
+        f"grasp         {'SUCCESS' if o.success else 'FAILED'}",
+        f"fingers       {j['fingers']} of 5 at most during closing and lifting; at the end: {contacts}",
+        f"lifted        {j['lifted']:.3f} m (object moved {j['displacement']:.3f} m sideways)",
+        f"table force   {j['max_table_force']:.1f} N at most",
+        f"cost          {j['cost']:.4f} (fingers {o.cost.fingers[0]:.2f}, table {o.cost.table[0]:.3f}, "
+        f"acceleration {o.cost.accel[0]:.4f}, control {o.cost.control[0]:.4f})",
+    ]
+    if o.render is not None:
+        lines.append(f"picture       {o.render}")
+    return "\n".join(lines)
+
+
+def _check_shift(shift: Sequence[float]) -> tuple[float, float]:
+    s = np.asarray(shift, dtype=float)
+    if s.shape != (2,) or not np.all(np.isfinite(s)):
+        raise ValueError(f"shift must be two finite numbers (DX, DY in metres), got {shift!r}")
+    if np.any(np.abs(s) > 0.6):
+        raise ValueError(f"shift {tuple(s)} would move the object off the table (|DX|, |DY| ≤ 0.6 m)")
+    return float(s[0]), float(s[1])
+
+
+def _rounded(a: Array) -> list[float]:
+    return [round(float(v), 4) for v in a]
+
+
+def _png(pixels: NDArray[np.uint8]) -> bytes:
+    """A minimal RGB PNG encoder (no imaging library needed)."""
+    rows, cols = pixels.shape[:2]
+    raw = b"".join(b"\x00" + pixels[r].tobytes() for r in range(rows))
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return (
+            struct.pack(">I", len(body))
+            + kind
+            + body
+            + struct.pack(">I", zlib.crc32(kind + body) & 0xFFFFFFFF)
+        )
+
+    header = struct.pack(">IIBBBBB", cols, rows, 8, 2, 0, 0, 0)
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", header)
+        + chunk(b"IDAT", zlib.compress(raw, 6))
+        + chunk(b"IEND", b"")
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(main())
