@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import json
+from collections.abc import Callable
 from typing import Any
 
 import msgpack
@@ -23,6 +24,8 @@ from avatar_station.learning import (
 )
 from avatar_station.learning.viapoint import ViaPointTask, standard_problem
 from common.dmp import Dmp
+
+Problem = tuple[Dmp, ViaPointTask]
 
 
 class Recorder:
@@ -56,7 +59,7 @@ def _never(task: ViaPointTask) -> ViaPointTask:
     return dataclasses.replace(task, tolerance=1e-12)
 
 
-def test_one_task_call_per_update_with_the_mean_first_and_fresh_seeds(problem) -> None:  # type: ignore[no-untyped-def]
+def test_one_task_call_per_update_with_the_mean_first_and_fresh_seeds(problem: Problem) -> None:
     dmp, task = problem
     rec = Recorder(_never(task))
     loop = LearningLoop(dmp, rec, LoopSettings(max_updates=3), seed=11)
@@ -76,7 +79,7 @@ def test_one_task_call_per_update_with_the_mean_first_and_fresh_seeds(problem) -
         loop.step()
 
 
-def test_reused_rollouts_are_the_best_two_of_the_previous_update(problem) -> None:  # type: ignore[no-untyped-def]
+def test_reused_rollouts_are_the_best_two_of_the_previous_update(problem: Problem) -> None:
     dmp, task = problem
     h = LearningLoop(dmp, _never(task), LoopSettings(max_updates=5), seed=2).run().history
     for prev, cur in itertools.pairwise(h):
@@ -85,7 +88,7 @@ def test_reused_rollouts_are_the_best_two_of_the_previous_update(problem) -> Non
         assert cur.best_cost == min(cur.mean_cost, *cur.rollout_costs, *cur.reused_costs)
 
 
-def test_the_dmp_alone_succeeding_means_no_learning(problem) -> None:  # type: ignore[no-untyped-def]
+def test_the_dmp_alone_succeeding_means_no_learning(problem: Problem) -> None:
     dmp, _ = problem
     mid = dmp.rollout()[1][50, :3]
     rec = Recorder(ViaPointTask(viapoint=tuple(mid)), fingers=True)
@@ -101,7 +104,7 @@ def test_the_dmp_alone_succeeding_means_no_learning(problem) -> None:  # type: i
     assert len(report.rollout_costs) == 7
 
 
-def test_stops_at_the_first_update_whose_mean_succeeds(problem) -> None:  # type: ignore[no-untyped-def]
+def test_stops_at_the_first_update_whose_mean_succeeds(problem: Problem) -> None:
     dmp, task = problem
     seen: list[UpdateReport] = []
     result = LearningLoop(dmp, task, callback=seen.append, seed=0).run()
@@ -126,7 +129,9 @@ def _strip_wall(state: dict[str, Any]) -> dict[str, Any]:
         ("enac", ExplorationSettings()),
     ],
 )
-def test_resumed_loop_is_bit_identical_to_an_uninterrupted_one(problem, algorithm, exploration) -> None:  # type: ignore[no-untyped-def]
+def test_resumed_loop_is_bit_identical_to_an_uninterrupted_one(
+    problem: Problem, algorithm: str, exploration: ExplorationSettings
+) -> None:
     dmp, task = problem
     task = dataclasses.replace(_never(task), bounds=GoalBounds(dmp.goal - 0.01, dmp.goal + 0.01))
     settings = LoopSettings(algorithm=algorithm, exploration=exploration, max_updates=12)
@@ -148,7 +153,41 @@ def test_resumed_loop_is_bit_identical_to_an_uninterrupted_one(problem, algorith
     assert a == b and len(a) == 13
 
 
-def test_restore_refuses_other_settings_and_malformed_state(problem) -> None:  # type: ignore[no-untyped-def]
+class FlakyTask:
+    """Fails once on a chosen call, like a farm worker dying mid-update."""
+
+    def __init__(self, inner: ViaPointTask, fail_on: int) -> None:
+        self.inner = inner
+        self.fail_on = fail_on
+        self.calls = 0
+
+    def evaluate(self, times: np.ndarray, trajectories: np.ndarray, seeds: np.ndarray) -> TaskResult:
+        self.calls += 1
+        if self.calls == self.fail_on:
+            raise RuntimeError("worker lost")
+        return self.inner.evaluate(times, trajectories, seeds)
+
+    def goal_bounds(self) -> GoalBounds | None:
+        return None
+
+
+def test_a_failed_update_leaves_the_loop_unchanged_and_can_be_retried(problem: Problem) -> None:
+    dmp, task = problem
+    settings = LoopSettings(algorithm="pibb", max_updates=6)
+    straight = LearningLoop(dmp, _never(task), settings, seed=4)
+    straight.run()
+    flaky = LearningLoop(dmp, FlakyTask(_never(task), fail_on=3), settings, seed=4)
+    flaky.run(max_steps=2)
+    before = flaky.state()
+    with pytest.raises(RuntimeError, match="worker lost"):
+        flaky.step()
+    assert flaky.state() == before
+    flaky.run()
+    assert flaky.policy == straight.policy
+    assert _strip_wall(flaky.state()) == _strip_wall(straight.state())
+
+
+def test_restore_refuses_other_settings_and_malformed_state(problem: Problem) -> None:
     dmp, task = problem
     loop = LearningLoop(dmp, task, LoopSettings(max_updates=4), seed=1)
     loop.step()
@@ -186,7 +225,9 @@ class BadTask:
         (lambda r: "nope", "TaskResult"),
     ],
 )
-def test_bad_task_output_raises_a_clear_error(problem, mutate, message) -> None:  # type: ignore[no-untyped-def]
+def test_bad_task_output_raises_a_clear_error(
+    problem: Problem, mutate: Callable[[TaskResult], Any], message: str
+) -> None:
     dmp, _ = problem
     with pytest.raises(ValueError, match=message):
         LearningLoop(dmp, BadTask(mutate)).step()

@@ -4,6 +4,8 @@ as written in ALGORITHMS.md and the cited code, so the vectorised updates are ch
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 
@@ -310,7 +312,7 @@ def test_enac_step_moves_the_mean_trajectory_by_step_sigma_at_most(basis: Policy
 
 # ---------------------------------------------------------------------- purity and bad input
 @pytest.mark.parametrize("update", [pi2_update, pibb_update, power_update])
-def test_updates_are_pure_and_deterministic(basis: PolicyBasis, update) -> None:  # type: ignore[no-untyped-def]
+def test_updates_are_pure_and_deterministic(basis: PolicyBasis, update: Callable[..., Policy]) -> None:
     policy, ro, costs = _problem(basis)
     before = (policy.weights.copy(), ro.weights.copy(), costs.state.copy())
     a, b = update(policy, ro, costs, basis), update(policy, ro, costs, basis)
@@ -323,7 +325,7 @@ def test_updates_are_pure_and_deterministic(basis: PolicyBasis, update) -> None:
 
 
 @pytest.mark.parametrize("update", [pi2_update, pibb_update, power_update, enac_update])
-def test_bad_inputs_raise_clear_errors(basis: PolicyBasis, update) -> None:  # type: ignore[no-untyped-def]
+def test_bad_inputs_raise_clear_errors(basis: PolicyBasis, update: Callable[..., Policy]) -> None:
     if update is enac_update:
         policy, ro, _ = _enac_problem(basis, 5, 0)
     else:

@@ -18,6 +18,8 @@ from avatar_station.learning import (
 from avatar_station.learning.viapoint import ViaPointTask, standard_problem
 from common.dmp import Dmp
 
+Problem = tuple[Dmp, ViaPointTask]
+
 SEEDS = (0, 1, 2)
 
 
@@ -33,21 +35,21 @@ def _curve(dmp: Dmp, task: ViaPointTask, settings: LoopSettings, seed: int, upda
 
 
 @pytest.mark.parametrize("algorithm", ["pi2", "power"])
-def test_pi2_and_power_cut_the_cost_by_90_percent_within_30_updates(problem, algorithm) -> None:  # type: ignore[no-untyped-def]
+def test_pi2_and_power_cut_the_cost_by_90_percent_within_30_updates(problem: Problem, algorithm: str) -> None:
     dmp, task = problem
     for seed in SEEDS:
         c = _curve(dmp, task, LoopSettings(algorithm=algorithm), seed, 30)
         assert c[30] <= 0.1 * c[0], (seed, c[30] / c[0])  # measured 0.023–0.058 over 10 seeds
 
 
-def test_pibb_lowers_the_cost(problem) -> None:  # type: ignore[no-untyped-def]
+def test_pibb_lowers_the_cost(problem: Problem) -> None:
     dmp, task = problem
     for seed in SEEDS:
         c = _curve(dmp, task, LoopSettings(algorithm="pibb"), seed, 30)
         assert c[30] <= 0.2 * c[0], (seed, c[30] / c[0])  # measured 0.029–0.063 over 10 seeds
 
 
-def test_enac_lowers_the_cost_slowly(problem) -> None:  # type: ignore[no-untyped-def]
+def test_enac_lowers_the_cost_slowly(problem: Problem) -> None:
     """The paper's finding: eNAC is the slowest (and least steady) of the learners."""
     dmp, task = problem
     ratios = []
@@ -60,11 +62,11 @@ def test_enac_lowers_the_cost_slowly(problem) -> None:  # type: ignore[no-untype
 
 
 def _end_target_task(dmp: Dmp, offset: np.ndarray, bounds: GoalBounds | None) -> ViaPointTask:
-    return ViaPointTask(end_target=tuple(dmp.goal[:3] + offset), bounds=bounds)  # type: ignore[arg-type]
+    return ViaPointTask(end_target=tuple(dmp.goal[:3] + offset), bounds=bounds)
 
 
 @pytest.mark.parametrize("algorithm", ["pi2", "pibb"])
-def test_goal_learning_reaches_a_target_off_the_demo_goal(problem, algorithm) -> None:  # type: ignore[no-untyped-def]
+def test_goal_learning_reaches_a_target_off_the_demo_goal(problem: Problem, algorithm: str) -> None:
     dmp, _ = problem
     offset = np.array([0.03, -0.02, -0.03])
     bounds = GoalBounds(dmp.goal - np.array([0.06, 0.06, 0.06, 0, 0, 0]), dmp.goal + 0.06)
@@ -102,7 +104,7 @@ class EndRecorder:
 
 
 @pytest.mark.parametrize("algorithm", ["pi2", "pibb", "power"])
-def test_goal_stays_within_bounds_when_the_target_lies_outside(problem, algorithm) -> None:  # type: ignore[no-untyped-def]
+def test_goal_stays_within_bounds_when_the_target_lies_outside(problem: Problem, algorithm: str) -> None:
     """The target is 3 cm below the demo goal, the bound 1 cm: sampled and learned goals stop at it."""
     dmp, _ = problem
     lower = dmp.goal - np.array([0.05, 0.05, 0.01, 0, 0, 0])
@@ -118,3 +120,10 @@ def test_goal_stays_within_bounds_when_the_target_lies_outside(problem, algorith
     assert bounds.contains(result.policy.goal)
     assert result.policy.goal[2] == pytest.approx(lower[2], abs=0.002)
     np.testing.assert_allclose(result.policy.goal[:2] - dmp.goal[:2], [0.03, -0.02], atol=0.01)
+
+
+def test_benchmark_rows() -> None:
+    from avatar_station.learning.benchmark import run_viapoint_benchmark
+
+    (row,) = run_viapoint_benchmark(algorithms=["pi2"], seeds=[0], updates=5)
+    assert row.algorithm == "pi2" and 0 < row.cost_ratio < 1 and row.updates_to_success == 12

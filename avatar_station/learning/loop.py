@@ -257,9 +257,41 @@ class LearningLoop:
         return self.result()
 
     def step(self) -> UpdateReport:
-        """Run one update: one task call, the report, and (unless finished) the learner's update."""
+        """Run one update: one task call, the report, and (unless finished) the learner's update.
+
+        All or nothing: if the task or the learner raises, the loop (generator included) is left as it
+        was, so calling :meth:`step` again repeats the same update with the same seeds and noise. The
+        callback runs after the update is committed.
+        """
         if self._done:
             raise RuntimeError("the learning loop has finished; there is no update left to run")
+        rng_state = self._rng.bit_generator.state
+        try:
+            report, commit = self._run_update()
+        except BaseException:
+            self._rng.bit_generator.state = rng_state
+            raise
+        commit()
+        self._history.append(report)
+        logger.debug(
+            "update %d: cost %.6g (best %.6g) gamma %.3f ok %s",
+            report.update,
+            report.mean_cost,
+            report.best_cost,
+            report.gamma,
+            report.success,
+        )
+        if self._done:
+            logger.info(
+                "learning %s after update %d", "succeeded" if report.success else "stopped", report.update
+            )
+        if self.callback is not None:
+            self.callback(report)
+        return report
+
+    def _run_update(self) -> tuple[UpdateReport, Callable[[], None]]:
+        """Compute update ``i`` without touching the loop's state (except the generator); return its
+        report and a function committing its effect."""
         started = time.perf_counter()
         s = self.settings
         i = self._update
@@ -293,23 +325,30 @@ class LearningLoop:
         success = bool(result.success[0])
 
         if success or i >= s.max_updates:
-            self._done = True
-            self._succeeded = success
+
+            def commit() -> None:
+                self._done = True
+                self._succeeded = success
+
         else:
             assert s.learner is not None
-            nxt = learner_update(s.algorithm, self._policy, learn, learn_costs, self.basis, s.learner)
-            self._policy = self._bounded(nxt)
+            nxt = self._bounded(
+                learner_update(s.algorithm, self._policy, learn, learn_costs, self.basis, s.learner)
+            )
             keep = np.argsort(totals, kind="stable")[: s.n_reuse]
-            self._kept = (learn.select(keep), learn_costs.select(keep)) if keep.size else None
-            self._update = i + 1
+            kept = (learn.select(keep), learn_costs.select(keep)) if keep.size else None
+
+            def commit() -> None:
+                self._policy = nxt
+                self._kept = kept
+                self._update = i + 1
 
         metrics = {k: _plain_float(v[0]) for k, v in result.metrics.items()}
-        best = float(min(mean_cost, float(totals.min()))) if totals.size else mean_cost
         report = UpdateReport(
             update=i,
             rollout_costs=tuple(float(c) for c in totals[:n_new]),
             reused_costs=tuple(float(c) for c in totals[n_new:]),
-            best_cost=best,
+            best_cost=float(min(mean_cost, float(totals.min()))) if totals.size else mean_cost,
             mean_cost=mean_cost,
             fingers=metrics.get("fingers"),
             success=success,
@@ -317,13 +356,7 @@ class LearningLoop:
             wall_time=time.perf_counter() - started,
             metrics=metrics,
         )
-        self._history.append(report)
-        logger.debug("update %d: cost %.6g (best %.6g) gamma %.3f ok %s", i, mean_cost, best, gamma, success)
-        if self._done:
-            logger.info("learning %s after update %d", "succeeded" if success else "stopped", i)
-        if self.callback is not None:
-            self.callback(report)
-        return report
+        return report, commit
 
     def _sample(self, n: int, gamma: float, mean_traj: Array) -> RollOuts:
         s = self.settings

@@ -10,9 +10,9 @@ With ``R = r I_K`` per dimension the projection ``M_t = R⁻¹ g_t g_tᵀ / (g_t
     δg      = Σ_k P_{0,k} ε^g_k          (goal learning: whole-trajectory probabilities, no projection)
 
 One probability per step and roll-out is shared by all six dimensions: the state cost is shared and the
-control cost is summed over the dimensions (the ROS ``policy_improvement`` code instead weights each
-dimension with its own control cost; with the small ``r`` used here the two agree closely). All ``P_{i,k}``
-equal when the costs at step ``i`` are all equal. Unexplored dimensions have ``ε = 0`` and do not move.
+control cost is summed over the dimensions, as in ``J`` (the ROS ``policy_improvement`` code instead gives
+each dimension probabilities from the state cost plus that dimension's own control cost). All ``P_{i,k}``
+are equal when the costs at step ``i`` are all equal. Unexplored dimensions have ``ε = 0`` and do not move.
 """
 
 from __future__ import annotations

@@ -48,8 +48,8 @@ class ViaPointTask:
     """Pass through ``viapoint`` (x, y, z) at ``via_fraction`` of the movement, end at ``end_target``,
     or both."""
 
-    viapoint: tuple[float, float, float] | None = None
-    end_target: tuple[float, float, float] | None = None
+    viapoint: tuple[float, ...] | None = None
+    end_target: tuple[float, ...] | None = None
     via_fraction: float = 0.5
     distance_scale: float = 0.01
     accel_weight: float = 1e-2
@@ -121,4 +121,4 @@ def standard_problem(
     t, poses = minimum_jerk_demo(duration=duration)
     dmp = fit(t, poses, n_basis)
     mid = poses[round(0.5 * (len(t) - 1)), :3]
-    return dmp, ViaPointTask(viapoint=tuple(mid + np.asarray(offset, dtype=float)))  # type: ignore[arg-type]
+    return dmp, ViaPointTask(viapoint=tuple(float(x) for x in mid + np.asarray(offset, dtype=float)))
