@@ -230,13 +230,20 @@ class Dmp:
         if not (math.isfinite(tau) and tau > 0):
             raise ValueError(f"duration must be a positive finite number of seconds, got {duration!r}")
         t = self.times(tau)
-        k = self._amplitude_scale(y0, g)  # (B, 6)
+        if b == 0:
+            return np.zeros((0, t.size, N_DIMS))
+        k = self.amplitude_scale(y0, g)  # (B, 6)
         forced = _forced_response(w.reshape(b * N_DIMS, -1), t, tau, self.n_basis, self.params)
         forced = forced.reshape(b, N_DIMS, -1) * k[..., None]
         free = _free_response(t, y0[None, :] - g, tau, self.params)  # (B, 6, N)
         return np.ascontiguousarray(np.moveaxis(g[..., None] + free + forced, -1, 1))
 
-    def _amplitude_scale(self, start: Array, goals: Array) -> Array:
+    def amplitude_scale(self, start: ArrayLike, goals: ArrayLike) -> Array:
+        """The forcing factor ``k_d`` ``(B, 6)`` for one start and goals ``(B, 6)``: ones in the shape
+        formulation, ``(g − y0) / (g − y0)_demo`` in the scaled one (so a weight perturbation moves the
+        trajectory by ``k_d · G δθ``)."""
+        start = np.asarray(start, dtype=float)
+        goals = np.atleast_2d(np.asarray(goals, dtype=float))
         if self.params.formulation == "shape":
             return np.ones_like(goals)
         demo = self.demo_amplitude

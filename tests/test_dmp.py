@@ -135,6 +135,21 @@ def test_rollout_batch_equals_sequential_rollouts() -> None:
             np.testing.assert_allclose(batch[i], one, atol=1e-9, rtol=0)
 
 
+def test_empty_batch() -> None:
+    t, p = grasp_like_demo()
+    d = dmp.fit(t, p)
+    assert d.rollout_batch(np.zeros((0, 6, d.n_basis))).shape == (0, t.size, 6)
+
+
+def test_amplitude_scale() -> None:
+    t, p = bump_demo()
+    goals = np.array([[0.4, 0, 0, 0, 0, 0], [-0.2, 0, 0, 0, 0, 0]])
+    scaled = dmp.fit(t, p, formulation="scaled", cutoff_hz=None)
+    np.testing.assert_allclose(scaled.amplitude_scale(np.zeros(6), goals)[:, 0], [2.0, -1.0])
+    np.testing.assert_array_equal(scaled.amplitude_scale(np.zeros(6), goals)[:, 1:], 1.0)
+    np.testing.assert_array_equal(dmp.fit(t, p).amplitude_scale(np.zeros(6), goals), 1.0)
+
+
 def test_weight_response_is_the_linear_map_of_the_weights() -> None:
     t, p = grasp_like_demo()
     d = dmp.fit(t, p)
