@@ -51,6 +51,7 @@ _FROM = {"up": "input", "down": "avatar"}
 _TO = {"up": "avatar", "down": "input"}
 _PATTERN = {"up": keys.UP_ALL, "down": keys.DOWN_ALL}
 _STOP = object()
+_MAX_BATCH = 256
 
 
 @dataclass(frozen=True)
@@ -218,17 +219,18 @@ class Relay:
         while True:
             timeout = None if not self._heap else max(0.0, self._heap[0].due - self._clock())
             try:
-                item = self._inbox.get(timeout=timeout)
+                batch = [self._inbox.get(timeout=timeout)]
             except queue.Empty:
-                item = None
-            while item is not None:
+                batch = []
+            while batch and len(batch) < _MAX_BATCH:  # bounded: a flood cannot hold back due copies
+                try:
+                    batch.append(self._inbox.get_nowait())
+                except queue.Empty:
+                    break
+            for item in batch:
                 if item is _STOP:
                     return
                 self._admit(item)
-                try:
-                    item = self._inbox.get_nowait()
-                except queue.Empty:
-                    item = None
             now = self._clock()
             while self._heap and self._heap[0].due <= now:
                 self._deliver(heapq.heappop(self._heap))

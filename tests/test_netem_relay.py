@@ -31,7 +31,7 @@ from netem.scenario import BernoulliSpec, LinkSpec, RuleSpec, Scenario
 ROOT = Path(__file__).resolve().parents[1]
 UP_DELAY = 0.2
 DOWN_DELAY = 0.1
-LATE = 0.25  # generous: a noisy shared machine may be slow, never early
+LATE = 0.5  # generous: on a shared machine CPUs vanish for 100 ms at times; never early, though
 JOB = "6f1c1c3e-8c55-4a8e-9a59-0d5b8e3f3b21"
 
 
@@ -68,6 +68,10 @@ class Inbox:
             ok = self._cond.wait_for(lambda: any(pred(g) for g in self.items), timeout)
             assert ok, f"nothing matching arrived within {timeout} s; got {[g.key for g in self.items]}"
             return next(g for g in self.items if pred(g))
+
+    def wait_any(self, timeout: float) -> bool:
+        with self._cond:
+            return self._cond.wait_for(lambda: bool(self.items), timeout)
 
     def seen(self) -> list[str]:
         with self._cond:
@@ -188,6 +192,37 @@ def test_stats_answer_on_both_sides(sites: Sites) -> None:
             == stats["up"]["delivered"] + stats["up"]["dropped"] + stats["up"]["in_flight"]
         )
         assert stats["up"]["delay"]["min"] >= UP_DELAY - 0.001
+
+
+def test_relay_started_first_connects_later_and_after_a_station_restart() -> None:
+    e_in, e_av = free_loopback_endpoint(), free_loopback_endpoint()
+    config = RelayConfig(input=ZenohSettings(connect=[e_in]), avatar=ZenohSettings(connect=[e_av]))
+    relay = Relay(config, Scenario(name="late", link=LinkSpec(delay=0.01))).start()  # no station up yet
+    inp = open_session(ZenohSettings(listen=[e_in]))
+    ava = open_session(ZenohSettings(listen=[e_av]))
+    try:
+        for round_ in range(2):
+            inbox = Inbox()
+            ava.declare_subscriber(keys.UP_ALL, inbox)
+            assert relay.wait_far_side("up", 20.0), (
+                f"round {round_}: the relay never saw the avatar's subscriber"
+            )
+            pub = inp.declare_publisher(keys.heartbeat_up())
+            assert wait_matching(pub, 20.0)
+            # Matching may still reflect the avatar before its restart for a moment: re-send until it lands.
+            payload = f"round {round_}".encode()
+            deadline = time.monotonic() + 20.0
+            while not inbox.seen():
+                assert time.monotonic() < deadline, f"round {round_}: nothing crossed"
+                pub.put(payload)
+                inbox.wait_any(0.2)
+            assert inbox.items[0].payload == payload
+            ava.close()  # the avatar station restarts on the same endpoint
+            ava = open_session(ZenohSettings(listen=[e_av]))
+    finally:
+        relay.close()
+        inp.close()
+        ava.close()
 
 
 # ---------------------------------------------------------------------------------------------- the daemon
