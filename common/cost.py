@@ -17,10 +17,13 @@
   (``ALGORITHMS.md``, physically valid grasps only); the simulator also refuses success above ``F_limit``.
 
 Choice of weights, measured on the scripted 2 s demonstrations (box, cylinder, cube; DMP roll-outs at
-10 ms): ``∫‖ẍ‖² dt`` is 1.9–3.1 (m²/s³) noise-free and about 6–7 with 1 mm tremor. With
-``w_a = 0.005`` the acceleration term is 0.010–0.016 for the demonstrations and ≈ 0.03 with tremor: it
-orders roll-outs that grasp with the same number of fingers (PI² normalises costs by their range, so a
-small term still decides ties) but stays an order of magnitude below one finger's worth of ``Φ`` (0.2).
+10 ms): ``∫‖ẍ‖² dt`` is 1.9–3.1 (m²/s³) noise-free and 11–12 with 1 mm (and 1 mrad) RMS tremor; with
+Gaussian exploration of the box DMP's weights scaled to a peak trajectory deviation (one standard
+deviation) of 1, 2 and 4 cm (and as many centiradians) it is 6, 17 and 62 (median of 200 roll-outs; 95th
+percentile 7, 22, 82). With ``w_a = 0.002`` the acceleration term is 0.004–0.006 for the demonstrations,
+≈ 0.02 with tremor and 0.011 / 0.034 / 0.125 under exploration (95th percentile 0.164 at 4 cm). It orders
+roll-outs that grasp with the same number of fingers (PI² normalises costs by their range, so a small term
+still decides ties) but stays below one finger's worth of ``Φ`` (0.2) even under 4 cm exploration.
 ``w_F = 0.5`` makes a force at the limit cost more than two fingers, while the few newtons of an
 incidental touch cost almost nothing (7 N, a goal 1.5 cm too low: 0.04); the penalty saturates at twice the
 limit (2.0, more than any ``Φ``), so one roll-out that slams into the table (a goal 8 cm too low: 820 N)
@@ -40,7 +43,7 @@ Array = NDArray[np.float64]
 
 N_FINGERS = 5
 TABLE_FORCE_LIMIT = 25.0  # N; above it a grasp is not physically valid (the simulator refuses success)
-ACCEL_WEIGHT = 0.005
+ACCEL_WEIGHT = 0.002
 TABLE_WEIGHT = 0.5
 TABLE_RATIO_CAP = 2.0  # the penalty stops growing at twice the force limit
 
