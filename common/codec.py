@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import struct
 from enum import StrEnum
-from typing import Any, Final, TypeVar
+from typing import Any, Final, TypeVar, overload
 
 import msgpack
 import numpy as np
@@ -153,12 +153,18 @@ def unpack_array(payload: bytes) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------- decode
+@overload
+def decode(data: bytes | bytearray | memoryview, *, max_size: int = ...) -> WireMessage: ...
+@overload
+def decode(
+    data: bytes | bytearray | memoryview, *, expect: type[M] | tuple[type[M], ...], max_size: int = ...
+) -> M: ...
 def decode(
     data: bytes | bytearray | memoryview,
     *,
     expect: type[M] | tuple[type[M], ...] | None = None,
     max_size: int = DEFAULT_MAX_SIZE,
-) -> M:
+) -> M | WireMessage:
     """Parse and validate one message. ``expect`` (a class or a tuple of classes) refuses other known
     types with ``unexpected_type``. Raises only :class:`WireError`."""
     try:
@@ -223,7 +229,7 @@ _ARRAY_ERRORS: Final = frozenset({"array_shape", "array_dtype"})
 
 def _from_validation(type_name: str, exc: ValidationError) -> WireError:
     errors = exc.errors(include_url=False, include_input=False)
-    kinds = {e["type"] for e in errors}
+    kinds: frozenset[str] = frozenset(e["type"] for e in errors)
     if kinds & _NON_FINITE_ERRORS:
         reason, pick = Reason.NON_FINITE, _NON_FINITE_ERRORS
     elif kinds & _ARRAY_ERRORS:

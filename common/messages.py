@@ -111,20 +111,6 @@ def _to_list(a: np.ndarray) -> list[Any]:
     return a.tolist()
 
 
-def Array(*shape: int | None) -> Any:
-    """``Annotated`` float64 ndarray type of the given shape (``None`` for a free axis)."""
-    return Annotated[
-        np.ndarray,
-        PlainValidator(_array_validator(shape)),
-        PlainSerializer(_to_list, when_used="json"),
-        WithJsonSchema(_array_json_schema(shape)),
-    ]
-
-
-Pose = Array(N_DIMS)
-"""A 6-D pose ``(x, y, z, roll, pitch, yaw)``."""
-
-
 def _check_weights(w: np.ndarray) -> np.ndarray:
     if not 1 <= w.shape[1] <= MAX_BASIS:
         raise PydanticCustomError(
@@ -135,7 +121,24 @@ def _check_weights(w: np.ndarray) -> np.ndarray:
     return w
 
 
-Weights = Annotated[Array(N_DIMS, None), AfterValidator(_check_weights)]
+_POSE_SHAPE: Final = (N_DIMS,)
+_WEIGHTS_SHAPE: Final = (N_DIMS, None)
+
+Pose = Annotated[
+    np.ndarray,
+    PlainValidator(_array_validator(_POSE_SHAPE)),
+    PlainSerializer(_to_list, when_used="json"),
+    WithJsonSchema(_array_json_schema(_POSE_SHAPE)),
+]
+"""A 6-D pose ``(x, y, z, roll, pitch, yaw)`` as a read-only float64 array."""
+Weights = Annotated[
+    np.ndarray,
+    PlainValidator(_array_validator(_WEIGHTS_SHAPE)),
+    AfterValidator(_check_weights),
+    PlainSerializer(_to_list, when_used="json"),
+    WithJsonSchema(_array_json_schema(_WEIGHTS_SHAPE)),
+]
+"""DMP weights ``(6, K)``, ``1 ≤ K ≤ MAX_BASIS``."""
 Text = Annotated[str, Field(max_length=MAX_TEXT)]
 Seconds = Annotated[float, Field(gt=0.0)]
 Stamp = Annotated[float, Field(ge=0.0)]

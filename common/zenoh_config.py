@@ -205,10 +205,17 @@ def open_session(settings: ZenohSettings) -> zenoh.Session:
     return zenoh.open(build_config(settings))
 
 
+def is_matching(publisher: zenoh.Publisher) -> bool:
+    """Whether ``publisher`` has a matching subscriber now (``matching_status`` is a ``MatchingStatus``
+    at run time; the shipped type stubs call it a bool, so accept both)."""
+    status: Any = publisher.matching_status
+    return bool(getattr(status, "matching", status))
+
+
 def wait_matching(publisher: zenoh.Publisher, timeout: float) -> bool:
     """Block until ``publisher`` has a matching subscriber (or ``timeout`` seconds pass); return whether
     it has. Publish only after this: Zenoh drops samples silently while no subscriber is known."""
-    if publisher.matching_status.matching:
+    if is_matching(publisher):
         return True
     matched = threading.Event()
 
@@ -218,6 +225,6 @@ def wait_matching(publisher: zenoh.Publisher, timeout: float) -> bool:
 
     listener = publisher.declare_matching_listener(on_status)
     try:
-        return publisher.matching_status.matching or matched.wait(timeout)
+        return is_matching(publisher) or matched.wait(timeout)
     finally:
         listener.undeclare()

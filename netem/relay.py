@@ -40,7 +40,7 @@ from typing import Any
 import zenoh
 
 from common import keys
-from common.zenoh_config import open_session, wait_matching
+from common.zenoh_config import is_matching, open_session, wait_matching
 from netem.config import RelayConfig
 from netem.scenario import Direction, LinkSet, Scenario, load_scenario
 from netem.stats import RelayStats
@@ -177,7 +177,7 @@ class Relay:
             matching = False
             if probe is not None and not self._closed:
                 try:
-                    matching = bool(probe.matching_status.matching)
+                    matching = is_matching(probe)
                 except zenoh.ZError:
                     matching = False
             snap[direction] = counters[direction] | {"far_side_subscribers": matching}

@@ -24,8 +24,8 @@ def every_message() -> list[m.WireMessage]:
         m.JobCancel(job_id=JOB, reason="operator pressed stop"),
         m.ResultAck(job_id=JOB),
         m.JobAck(job_id=JOB, duplicate=True),
-        m.JobStatus(job_id=JOB, seq=4, state="learning", update_count=9, best_cost=1.25, fingers=3),
-        m.JobStatus(job_id=JOB, seq=0, state="rejected", error="weights contain NaN"),
+        m.JobStatus(job_id=JOB, seq=4, state=m.JobState.LEARNING, update_count=9, best_cost=1.25, fingers=3),
+        m.JobStatus(job_id=JOB, seq=0, state=m.JobState.REJECTED, error="weights contain NaN"),
         m.JobResult(job_id=JOB, seq=7, state="succeeded", success=True, lifted=True, fingers=5, dmp=spec),
         m.WorldState(seq=2, objects={"box": np.arange(6.0), "cube_1": np.ones(6)}),
         m.Heartbeat(sender="avatar", seq=10, expected_delay=1.3, last_seen=8, status_seqs={JOB: 4}),
@@ -59,7 +59,11 @@ def test_arrays_travel_as_raw_bytes() -> None:
     r = request(dmp=m.DmpSpec.from_dmp(demo_dmp()).model_copy(update={"weights": w}))
     data = codec.encode(r)
     assert w.astype("<f8").tobytes() in data  # contiguous, not per element
-    for a in (np.arange(12, dtype=np.int32).reshape(3, 4), np.ones((2, 0)), np.float32([1.5, -2]).byteswap()):
+    for a in (
+        np.arange(12, dtype=np.int32).reshape(3, 4),
+        np.ones((2, 0)),
+        np.array([1.5, -2.0], dtype=">f4"),
+    ):
         back = codec.unpack_array(codec.pack_array(a))
         assert back.dtype == a.dtype.newbyteorder("=") and back.shape == a.shape
         np.testing.assert_array_equal(back, a)
@@ -76,7 +80,7 @@ def _pack(obj: object) -> bytes:
 
 def _bad_inputs() -> list[tuple[str, object, Reason]]:
     good = codec.encode(request())
-    status = _raw(m.JobStatus(job_id=JOB, seq=1, state="planning"))
+    status = _raw(m.JobStatus(job_id=JOB, seq=1, state=m.JobState.PLANNING))
     req = _raw(request())
     nan_w = req | {"dmp": req["dmp"] | {"weights": np.full((6, 50), np.nan)}}
     inf_w = req | {"dmp": req["dmp"] | {"weights": np.full((6, 50), -np.inf)}}

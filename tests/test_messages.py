@@ -78,7 +78,7 @@ def test_job_request_refuses_bad_fields(changes: dict[str, object], error_type: 
 
 def test_dmp_spec_limits() -> None:
     good = m.DmpSpec.from_dmp(demo_dmp()).to_arrays()
-    for change, error in [
+    cases: list[tuple[dict[str, object], str]] = [
         ({"weights": np.full((6, 50), np.inf)}, "non_finite"),
         ({"weights": np.zeros((6, m.MAX_BASIS + 1))}, "array_shape"),
         ({"weights": np.zeros((7, 50))}, "array_shape"),
@@ -86,7 +86,8 @@ def test_dmp_spec_limits() -> None:
         ({"dt": 3.0}, "value_error"),  # longer than the movement
         ({"s_end": 1.5}, "less_than"),
         ({"formulation": "other"}, "literal_error"),
-    ]:
+    ]
+    for change, error in cases:
         with pytest.raises(ValidationError) as info:
             m.DmpSpec.model_validate(good | change)
         assert error in {e["type"] for e in info.value.errors()}, change
@@ -97,13 +98,13 @@ def test_status_result_world_heartbeat_validate() -> None:
     s = m.JobStatus(job_id=job, seq=3, state=m.JobState.LEARNING, update_count=12, best_cost=0.4, fingers=4)
     assert not s.state.final and m.JobState("succeeded").final
     with pytest.raises(ValidationError):
-        m.JobStatus(job_id=job, seq=-1, state="learning")
+        m.JobStatus(job_id=job, seq=-1, state=m.JobState.LEARNING)
     with pytest.raises(ValidationError):
-        m.JobStatus(job_id=job, seq=0, state="thinking")
+        m.JobStatus(job_id=job, seq=0, state="thinking")  # type: ignore[arg-type]
     with pytest.raises(ValidationError):
-        m.JobStatus(job_id=job, seq=0, state="learning", fingers=6)
+        m.JobStatus(job_id=job, seq=0, state=m.JobState.LEARNING, fingers=6)
     with pytest.raises(ValidationError):
-        m.JobResult(job_id=job, seq=1, state="learning")  # not a final state
+        m.JobResult(job_id=job, seq=1, state="learning")  # type: ignore[arg-type]  # not final
     with pytest.raises(ValidationError):
         m.WorldState(seq=0, objects={"Box!": np.zeros(6)})
     with pytest.raises(ValidationError):

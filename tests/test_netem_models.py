@@ -22,7 +22,7 @@ def rng(seed: int = 0) -> np.random.Generator:
 
 def delays(model: LinkModel, n: int = N, spacing: float = 10.0) -> np.ndarray:
     """One-way delays of ``n`` messages sent ``spacing`` s apart (far enough that fifo never binds)."""
-    out = []
+    out: list[float] = []
     for i in range(n):
         t = i * spacing
         tx = model.transmit(t, 100)
