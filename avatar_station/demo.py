@@ -38,7 +38,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from common import dmp
 from common.cost import CostTerms, rollout_cost
-from common.operator import scripted_demonstration, split_demonstration
+from common.operator import scripted_demo, split_demo
 from common.scene import OBJECT_KINDS, Scene, build_scene, resolve_object
 from common.sim import Episode, GraspResult, GraspSimulator, GraspTiming, build_episode, evaluate
 
@@ -104,8 +104,8 @@ def demonstrate(target: str = "box") -> Demonstrated:
     """The scripted operator grasps ``target`` at its default pose; the reach is encoded as DMPs."""
     scene = build_scene(target)
     demo_pose = scene.target_pose
-    times, poses, timing = split_demonstration(scripted_demonstration(scene.target, demo_pose))
-    return Demonstrated(scene, dmp.fit(times, poses), timing, demo_pose)
+    reach, timing = split_demo(scripted_demo(scene.target, demo_pose))
+    return Demonstrated(scene, dmp.fit(reach.times, reach.poses), timing, demo_pose)
 
 
 def decode(demo: Demonstrated, object_pose: ArrayLike, *, transform: bool = True) -> Array:

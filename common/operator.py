@@ -12,8 +12,8 @@ The grasp pose is :func:`common.scene.grasp_pose` (the tool point between the fi
 table, under the object's centre). Optionally a small seeded tremor (band-limited noise around 8–12 Hz,
 as physiological tremor) is added to the poses; the random generator is passed in.
 
-:func:`split_demonstration` cuts a demonstration into what the DMP encodes (the reach, up to the moment the
-grip starts to close) and the :class:`common.sim.GraspTiming` of the rest.
+:func:`split_demo` cuts a demonstration into what the DMP encodes (the reach, up to the moment the grip
+starts to close) and the :class:`common.sim.GraspTiming` of the rest.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from common import frames
-from common.scene import DEFAULT_HAND_POSE, grasp_pose, resolve_object
+from common.scene import DEFAULT_HAND_POSE, OBJECTS, grasp_pose, resolve_object
 from common.sim import GraspTiming, min_jerk
 
 Array = NDArray[np.float64]
@@ -96,9 +96,9 @@ class Demonstration:
         return float(self.times[-1] - self.times[0])
 
 
-def scripted_demonstration(
+def scripted_demo(
     target: str,
-    object_pose: ArrayLike,
+    object_pose: ArrayLike | None = None,
     start: ArrayLike | None = None,
     *,
     timing: OperatorTiming | None = None,
@@ -106,15 +106,16 @@ def scripted_demonstration(
     tremor: float = 0.0,
     rng: np.random.Generator | None = None,
 ) -> Demonstration:
-    """A top-grasp demonstration of ``target`` (object name or kind) standing at ``object_pose``.
+    """A top-grasp demonstration of ``target`` (object name or kind) standing at ``object_pose`` (default:
+    where the scene puts it).
 
     ``start`` is the hand's pose when recording starts (default ``DEFAULT_HAND_POSE``); ``rate`` the
     recording rate in Hz; ``tremor`` the RMS tremor in metres (and as many milliradians per millimetre in
     orientation), which needs ``rng``.
     """
     timing = timing or OperatorTiming()
-    resolve_object(target)
-    pose = _check_pose("object_pose", object_pose)
+    name = resolve_object(target)
+    pose = OBJECTS[name].default_pose if object_pose is None else _check_pose("object_pose", object_pose)
     y0 = DEFAULT_HAND_POSE.copy() if start is None else _check_pose("start", start)
     if not (math.isfinite(rate) and 10.0 <= rate <= 10000.0):
         raise ValueError(f"rate must be between 10 Hz and 10 kHz, got {rate!r}")
@@ -143,9 +144,9 @@ def scripted_demonstration(
     return Demonstration(times=times, poses=poses, grip=grip)
 
 
-def split_demonstration(demo: Demonstration) -> tuple[Array, Array, GraspTiming]:
-    """``(times, poses, timing)``: the reach up to the first sample where the grip starts to close, and
-    the :class:`GraspTiming` of the rest, measured from the grip and height channels."""
+def split_demo(demo: Demonstration) -> tuple[Demonstration, GraspTiming]:
+    """``(reach, timing)``: the reach (what the DMP encodes) up to the last sample before the grip starts
+    to close, and the :class:`GraspTiming` of the rest, measured from the grip and height channels."""
     g, t, z = demo.grip, demo.times - demo.times[0], demo.poses[:, 2]
     closing = np.flatnonzero(g > GRIP_START)
     if closing.size == 0:
@@ -163,7 +164,10 @@ def split_demonstration(demo: Demonstration) -> tuple[Array, Array, GraspTiming]
         lift_duration=lift_duration,
         settle_duration=max(float(t[-1]) - lift_start - lift_duration, 0.0),
     )
-    return t[: i_close + 1].copy(), demo.poses[: i_close + 1].copy(), timing
+    reach = Demonstration(
+        times=t[: i_close + 1].copy(), poses=demo.poses[: i_close + 1].copy(), grip=g[: i_close + 1].copy()
+    )
+    return reach, timing
 
 
 # ---------------------------------------------------------------------------------------------- helpers

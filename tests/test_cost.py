@@ -7,7 +7,7 @@ import pytest
 
 from common import cost, dmp
 from common.cost import CostWeights, rollout_cost
-from common.operator import scripted_demonstration, split_demonstration
+from common.operator import scripted_demo, split_demo
 from common.scene import OBJECTS
 
 
@@ -83,8 +83,8 @@ def test_smoothness_never_outweighs_a_finger_on_real_demonstrations(target):
     """With w_a as chosen, the demonstrated reach (with or without tremor) costs well under a finger (0.2)."""
     pose = OBJECTS[target].default_pose
     for tremor, rng in ((0.0, None), (0.001, np.random.default_rng(4))):
-        times, poses, _ = split_demonstration(scripted_demonstration(target, pose, tremor=tremor, rng=rng))
-        policy = dmp.fit(times, poses)
+        reach, _ = split_demo(scripted_demo(target, pose, tremor=tremor, rng=rng))
+        policy = dmp.fit(reach.times, reach.poses)
         trajectory = policy.rollout()[1][None]
         terms = rollout_cost(trajectory, policy.dt, [5], [0.0])
         assert 0.002 < terms.accel[0] < 0.05, (target, tremor, terms.accel[0])

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import common.operator as operator_module
-from common.operator import OperatorTiming, scripted_demonstration, split_demonstration
+from common.operator import OperatorTiming, scripted_demo, split_demo
 from common.scene import DEFAULT_HAND_POSE, GRASP_CLEARANCE, OBJECTS, grasp_pose
 from common.sim import GraspTiming
 
@@ -17,7 +17,7 @@ BOX = OBJECTS["box"].default_pose
 
 
 def test_demonstration_approaches_descends_closes_and_lifts():
-    demo = scripted_demonstration("box", BOX)
+    demo = scripted_demo("box", BOX)
     t, p, g = demo.times, demo.poses, demo.grip
     assert t.shape == (401,) and p.shape == (401, 6) and g.shape == (401,)
     assert np.allclose(np.diff(t), 0.01) and demo.duration == pytest.approx(4.0)
@@ -35,17 +35,19 @@ def test_demonstration_approaches_descends_closes_and_lifts():
 
 def test_demonstration_turns_to_the_object_yaw():
     turned = BOX + np.array([0.05, 0.1, 0.0, 0.0, 0.0, 0.7])
-    demo = scripted_demonstration("box", turned, rate=200.0)
+    demo = scripted_demo("box", turned, rate=200.0)
     assert np.allclose(np.diff(demo.times), 0.005)
     assert demo.poses[400, 5] == pytest.approx(0.7)
     assert np.allclose(demo.poses[400, :2], turned[:2])
 
 
 def test_split_gives_the_reach_and_the_grasp_timing():
-    demo = scripted_demonstration("cylinder", OBJECTS["cylinder"].default_pose)
-    times, poses, timing = split_demonstration(demo)
-    assert times[-1] == pytest.approx(2.0) and poses.shape == (201, 6)
-    assert np.allclose(poses[-1], grasp_pose("cylinder", OBJECTS["cylinder"].default_pose))
+    demo = scripted_demo("cylinder")
+    reach, timing = split_demo(demo)
+    assert reach.times[-1] == pytest.approx(2.0) and reach.poses.shape == (201, 6)
+    assert np.all(reach.grip == 0.0)
+    assert np.allclose(reach.poses[-1], grasp_pose("cylinder", OBJECTS["cylinder"].default_pose))
+    np.testing.assert_array_equal(reach.poses, demo.poses[:201])
     expected = GraspTiming()
     assert timing.close_duration == pytest.approx(expected.close_duration, abs=0.011)
     assert timing.hold_duration == pytest.approx(expected.hold_duration, abs=0.02)
@@ -56,8 +58,8 @@ def test_split_gives_the_reach_and_the_grasp_timing():
 
 def test_split_follows_a_differently_paced_demonstration():
     pace = OperatorTiming(approach=1.2, descent=0.6, close=0.4, hold=0.5, lift=1.0, lift_height=0.06)
-    times, _, timing = split_demonstration(scripted_demonstration("box", BOX, timing=pace))
-    assert times[-1] == pytest.approx(1.8)
+    reach, timing = split_demo(scripted_demo("box", BOX, timing=pace))
+    assert reach.duration == pytest.approx(1.8)
     assert timing.close_duration == pytest.approx(0.4, abs=0.011)
     assert timing.hold_duration == pytest.approx(0.5, abs=0.02)
     assert timing.lift_duration == pytest.approx(1.0, abs=0.02)
@@ -65,40 +67,40 @@ def test_split_follows_a_differently_paced_demonstration():
 
 
 def test_tremor_is_seeded_small_and_optional():
-    a = scripted_demonstration("box", BOX, tremor=0.001, rng=np.random.default_rng(7))
-    b = scripted_demonstration("box", BOX, tremor=0.001, rng=np.random.default_rng(7))
-    c = scripted_demonstration("box", BOX, tremor=0.001, rng=np.random.default_rng(8))
-    clean = scripted_demonstration("box", BOX)
+    a = scripted_demo("box", BOX, tremor=0.001, rng=np.random.default_rng(7))
+    b = scripted_demo("box", BOX, tremor=0.001, rng=np.random.default_rng(7))
+    c = scripted_demo("box", BOX, tremor=0.001, rng=np.random.default_rng(8))
+    clean = scripted_demo("box", BOX)
     np.testing.assert_array_equal(a.poses, b.poses)
     assert not np.array_equal(a.poses, c.poses)
     noise = a.poses - clean.poses
     assert np.std(noise[:, :3], axis=0) == pytest.approx([0.001] * 3, rel=1e-6)
-    _, _, timing = split_demonstration(a)
+    _, timing = split_demo(a)
     assert timing.lift_height == pytest.approx(0.10, abs=0.003)
     with pytest.raises(ValueError, match="random generator"):
-        scripted_demonstration("box", BOX, tremor=0.001)
+        scripted_demo("box", BOX, tremor=0.001)
 
 
 def test_bad_inputs_are_refused():
     with pytest.raises(ValueError, match="unknown object"):
-        scripted_demonstration("teapot", BOX)
+        scripted_demo("teapot", BOX)
     with pytest.raises(ValueError, match="6-D pose"):
-        scripted_demonstration("box", BOX[:3])
+        scripted_demo("box", BOX[:3])
     with pytest.raises(ValueError, match="NaN"):
-        scripted_demonstration("box", np.full(6, np.nan))
+        scripted_demo("box", np.full(6, np.nan))
     with pytest.raises(ValueError, match="rate"):
-        scripted_demonstration("box", BOX, rate=0.0)
+        scripted_demo("box", BOX, rate=0.0)
     with pytest.raises(ValueError, match="tremor"):
-        scripted_demonstration("box", BOX, tremor=0.5, rng=np.random.default_rng(0))
+        scripted_demo("box", BOX, tremor=0.5, rng=np.random.default_rng(0))
     with pytest.raises(ValueError, match="approach must be positive"):
         OperatorTiming(approach=0.0)
-    demo = scripted_demonstration("box", BOX)
+    demo = scripted_demo("box", BOX)
     with pytest.raises(ValueError, match="never closes"):
-        split_demonstration(type(demo)(demo.times, demo.poses, np.zeros_like(demo.grip)))
+        split_demo(type(demo)(demo.times, demo.poses, np.zeros_like(demo.grip)))
     flat = demo.poses.copy()
     flat[:, 2] = flat[200, 2]
     with pytest.raises(ValueError, match="does not lift"):
-        split_demonstration(type(demo)(demo.times, flat, demo.grip))
+        split_demo(type(demo)(demo.times, flat, demo.grip))
     with pytest.raises(ValueError, match="strictly increasing"):
         type(demo)(demo.times[::-1], demo.poses, demo.grip)
     with pytest.raises(ValueError, match=r"grip must lie in \[0, 1\]"):

@@ -7,7 +7,7 @@ import pytest
 
 from common import dmp
 from common.cost import TABLE_FORCE_LIMIT
-from common.operator import scripted_demonstration, split_demonstration
+from common.operator import scripted_demo, split_demo
 from common.scene import build_scene
 from common.sim import (
     LIFT_SUCCESS,
@@ -23,8 +23,8 @@ from common.sim import (
 def box():
     """The box scene, a DMP of the scripted box demonstration and its grasp timing."""
     scene = build_scene("box")
-    times, poses, timing = split_demonstration(scripted_demonstration("box", scene.target_pose))
-    return scene, dmp.fit(times, poses), timing
+    reach, timing = split_demo(scripted_demo("box", scene.target_pose))
+    return scene, dmp.fit(reach.times, reach.poses), timing
 
 
 @pytest.fixture(scope="module")
