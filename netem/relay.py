@@ -15,7 +15,8 @@ object (encoding ``application/json``)::
 
     {"scenario": "haptics2", "seed": 0, "expected_delay": 0.85, "uptime": 12.5,
      "up":   {"received": 3, "delivered": 3, "dropped": 0, "dropped_by": {}, "duplicated": 0,
-              "reordered": 0, "failed": 0, "in_flight": 0, "far_side_subscribers": true,
+              "reordered": 0, "failed": 0, "unheard": 0, "in_flight": 0,
+              "far_side_subscribers": true,
               "delay": {"count": 3, "mean": 0.80, "min": …, "p50": …, "p99": …, "max": …},
               "lateness": {…}},
      "down": {…}}
@@ -272,7 +273,8 @@ class Relay:
             ok = False
             log.warning("could not forward %s to the %s side: %s", a.key, _TO[a.direction], exc)
         now = self._clock()
-        self._stats.delivered(a.direction, now - a.t, now - item.due, ok)
+        heard = is_matching(self._probes[a.direction])
+        self._stats.delivered(a.direction, now - a.t, now - item.due, ok, heard)
 
     # ------------------------------------------------------------------ helpers
     def _check_separate(self) -> None:

@@ -4,9 +4,11 @@ Counts are of messages received from one side (``received``), copies handed to t
 (``delivered``), messages dropped by reason (``dropped``: ``outage``, ``loss``, ``queue``; the relay's own
 ``overflow`` when too many are in flight, ``shutdown`` for those still held at stop), extra copies made
 (``duplicated``), copies held back to reorder (``reordered``), copies Zenoh refused to send (``failed``),
-and copies held now (``in_flight``). ``delay`` summarises the measured one-way hold (arrival at the
-relay → handed to Zenoh on the far side) and ``lateness`` how much later than scheduled that was, over
-the last :data:`WINDOW` deliveries, in seconds.
+copies handed over while nothing on the far side subscribed to that direction's keys, which Zenoh then
+drops silently (``unheard``, counted within ``delivered``), and copies held now (``in_flight``).
+``delay`` summarises the measured one-way hold (arrival at the relay → handed to Zenoh on the far side)
+and ``lateness`` how much later than scheduled that was, over the last :data:`WINDOW` deliveries, in
+seconds.
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ class DirectionStats:
         self.duplicated = 0
         self.reordered = 0
         self.failed = 0
+        self.unheard = 0
         self.in_flight = 0
         self.dropped: Counter[str] = Counter()
         self.delays: deque[float] = deque(maxlen=WINDOW)
@@ -61,6 +64,7 @@ class DirectionStats:
             "duplicated": self.duplicated,
             "reordered": self.reordered,
             "failed": self.failed,
+            "unheard": self.unheard,
             "in_flight": self.in_flight,
             "delay": summary(self.delays),
             "lateness": summary(self.lateness),
@@ -89,12 +93,13 @@ class RelayStats:
             s.received += 1
             s.dropped[reason] += 1
 
-    def delivered(self, direction: str, delay: float, lateness: float, ok: bool) -> None:
+    def delivered(self, direction: str, delay: float, lateness: float, ok: bool, heard: bool = True) -> None:
         with self._lock:
             s = self._by_direction[direction]
             s.in_flight -= 1
             if ok:
                 s.delivered += 1
+                s.unheard += int(not heard)
                 s.delays.append(delay)
                 s.lateness.append(lateness)
             else:

@@ -192,6 +192,7 @@ def test_stats_answer_on_both_sides(sites: Sites) -> None:
             == stats["up"]["delivered"] + stats["up"]["dropped"] + stats["up"]["in_flight"]
         )
         assert stats["up"]["delay"]["min"] >= UP_DELAY - 0.001
+        assert stats["up"]["unheard"] == 0
 
 
 def test_relay_started_first_connects_later_and_after_a_station_restart() -> None:
@@ -237,7 +238,8 @@ def _wait_for_stats(session: zenoh.Session, proc: subprocess.Popen[bytes], timeo
     raise AssertionError("the relay never answered on mmt/netem/stats")
 
 
-def test_daemon_relays_and_stops_cleanly_on_sigterm(tmp_path: Path) -> None:
+@pytest.mark.parametrize("stop_signal", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_daemon_relays_and_stops_cleanly(tmp_path: Path, stop_signal: signal.Signals) -> None:
     e_in, e_av = free_loopback_endpoint(), free_loopback_endpoint()
     inp = open_session(ZenohSettings(listen=[e_in]))
     ava = open_session(ZenohSettings(listen=[e_av]))
@@ -264,12 +266,12 @@ def test_daemon_relays_and_stops_cleanly_on_sigterm(tmp_path: Path) -> None:
         assert wait_matching(pub, 10.0)
         pub.put(b"beat")
         assert inbox.wait_for(lambda g: g.key == keys.heartbeat_up()).payload == b"beat"
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(stop_signal)
         _, err = proc.communicate(timeout=20.0)
         assert proc.returncode == 0, err.decode()
         assert b"relay closed" in err
         final = json.loads(stats_file.read_text())
-        assert final["up"]["delivered"] == 1
+        assert final["up"]["delivered"] == 1 and final["up"]["unheard"] == 0
     finally:
         if proc.poll() is None:
             proc.kill()
