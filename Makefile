@@ -30,6 +30,7 @@ bench: $(STAMP)
 	$(PY) -m pip install -q -e '.[test,bench]'
 	$(PY) bench/dmp.py
 	$(PY) bench/sim.py
+	$(PY) bench/netem.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
