@@ -27,11 +27,19 @@ curling). The thumb's distal phalanx carries a flat pad (a thin capsule alone mi
 errors). Closing is commanded by one grip channel in ``[0, 1]`` (see :meth:`Scene.grip_to_ctrl`).
 
 Sensors (all native, read from ``sensordata``): per finger a contact sensor (the finger's subtree against
-the target object's geom, ``found`` = number of contacts), the net hand–table contact force, and frame
-sensors on the target object and the hand (``mjOBJ_XBODY``: the body frame, not the centre of mass).
+the target object's geom, ``found`` = number of contacts), the net hand–table and net hand–object contact
+forces (world frame; a squeeze cancels in the latter, a push does not), and frame sensors on the target
+object and the hand (``mjOBJ_XBODY``: the body frame, not the centre of mass).
 
 The model is built once; per-episode object poses go into the initial state (:meth:`Scene.initial_state`),
 so a farm worker builds its scene once and may draw a different object pose for every roll-out.
+
+How forgiving the hand is (tuned to DESIGN §7's measurements on a floating hand; the scripted 2 s
+demonstration decoded for the perceived pose, the object actually off by 1–5 cm in eight directions):
+nothing fails at 1–2 cm; at 3 cm the box fails in 4 of 8 directions (those across the grasp, ±y, where a
+fingertip or the thumb lands on the box, and the two diagonals towards the thumb), the cylinder in 2–3 of 8
+(along the finger row, where the thumb slides off its side); at 4 cm the box fails in 4 and the cylinder in
+all 8; at 5 cm the box in 6. Errors along the finger row cost fingers before they cost the grasp.
 """
 
 from __future__ import annotations
@@ -107,7 +115,7 @@ class ObjectSpec:
         return np.array([self.default_xy[0], self.default_xy[1], self.rest_height, 0.0, 0.0, 0.0])
 
 
-# The box's long side lies along x (the finger row); its short side (6.2 cm) spans the grasp.
+# The box (9 × 7.2 × 7 cm) lies with its long side along x (the finger row); its 7.2 cm side spans the grasp.
 OBJECTS: dict[str, ObjectSpec] = {
     spec.name: spec
     for spec in (
@@ -118,7 +126,8 @@ OBJECTS: dict[str, ObjectSpec] = {
         ObjectSpec("cube3", "cube", (0.025, 0.025, 0.025), 0.10, (0.9, 0.8, 0.2, 1.0), (-0.30, 0.30)),
     )
 }
-DEFAULT_HAND_POSE = np.array([-0.25, -0.15, 0.30, 0.0, 0.0, 0.0])
+DEFAULT_HAND_POSE = np.array([-0.25, -0.15, 0.30, 0.0, 0.0, 0.0])  # where demonstrations start
+DEFAULT_HAND_POSE.flags.writeable = False
 GRASP_CLEARANCE = 0.022  # tool point height above the table in a top grasp
 
 
@@ -153,9 +162,11 @@ class Scene:
     """A compiled grasp scene and the names and addresses the rest of the project needs.
 
     ``finger_contact_adr[i]`` is the ``sensordata`` index of the number of contacts between finger
-    ``FINGERS[i]`` and the target object; ``table_force_adr`` starts the 3-vector of the net hand–table
-    contact force (world frame); ``object_pos_adr``/``object_quat_adr`` the target's body-frame position
-    and orientation; ``hand_pos_adr`` the hand's root (tool point) position.
+    ``FINGERS[i]`` and the target object; ``table_force_adr`` and ``object_force_adr`` start the
+    3-vectors of the net hand–table and hand–object contact forces (world frame);
+    ``object_pos_adr``/``object_quat_adr`` the target's body-frame position and orientation;
+    ``hand_pos_adr`` the hand's root (tool point) position. ``mocap_id`` indexes ``MjData.mocap_pos``;
+    ``object_body_ids``/``object_qpos_adrs`` and ``rest_heights`` are by object name.
     """
 
     model: mujoco.MjModel
@@ -209,8 +220,12 @@ class Scene:
     def initial_state(
         self, hand_pose: ArrayLike | None = None, object_pose: ArrayLike | None = None
     ) -> Array:
-        """A full-physics state ``(nstate,)``: everything at rest, the hand (and its mocap target) at
-        ``hand_pose``, the target object at ``object_pose`` (default: this world's pose)."""
+        """A full-physics state ``(nstate,)``: everything at rest, the hand at ``hand_pose`` (default
+        ``DEFAULT_HAND_POSE``), the target object at ``object_pose`` (default: this world's pose).
+
+        The mocap target is not part of a MuJoCo state: whoever steps the model commands it (the
+        simulator does so at every step, starting at the trajectory's first pose, where the hand is).
+        """
         hand = DEFAULT_HAND_POSE if hand_pose is None else _check_pose("hand_pose", hand_pose)
         obj = None if object_pose is None else _check_pose("object_pose", object_pose)
         return self.initial_states(hand[None], None if obj is None else obj[None])[0]
@@ -225,17 +240,11 @@ class Scene:
         out = np.empty((b, self.nstate))
         for i in range(b):
             mujoco.mj_resetData(self.model, data)
-            self._place_hand(data, hands[i])
+            _set_free_pose(data, self.hand_qpos_adr, hands[i])
             if objs is not None:
                 _set_free_pose(data, self.object_qpos_adr, objs[i])
             mujoco.mj_getState(self.model, data, out[i], spec)
         return out
-
-    def _place_hand(self, data: mujoco.MjData, pose: Array) -> None:
-        quat = frames.euler_to_quat(pose[3:6])
-        data.mocap_pos[self.mocap_id] = pose[:3]
-        data.mocap_quat[self.mocap_id] = quat
-        _set_free_pose(data, self.hand_qpos_adr, pose)
 
 
 def build_scene(
@@ -558,8 +567,3 @@ def _check_poses(name: str, poses: ArrayLike, batch: int | None = None) -> Array
     if not np.all(np.isfinite(a)):
         raise ValueError(f"{name} contains NaN or infinite values")
     return a
-
-
-def yaw_of(quat: ArrayLike) -> Array:
-    """Yaw angles of quaternions ``(..., 4)`` (used to report an object's turn)."""
-    return frames.quat_to_euler(quat)[..., 2]

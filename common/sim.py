@@ -17,8 +17,13 @@ Outcome (:class:`GraspResult`, one entry per roll-out):
 - ``fingers_end``/``contacts_end``: fingers in contact at the last step;
 - ``lift``: the object's rise from its initial height at the end; ``displacement``: its horizontal travel;
 - ``max_table_force``: the largest net hand–table contact force over the roll-out (newtons);
+- ``max_object_force``: the largest net hand–object force (reported, not judged: a fingertip that lands on
+  the object's edge during the descent can briefly exceed 100 N and still end in a good grasp);
 - ``success``: lifted by at least ``LIFT_SUCCESS``, held by the thumb and at least one finger at the end,
-  and ``max_table_force ≤ TABLE_FORCE_LIMIT``.
+  and ``max_table_force ≤ TABLE_FORCE_LIMIT`` (physically valid grasps only).
+
+A roll-out that diverges (MuJoCo warns and resets the data) keeps its last outputs for the remaining
+steps, natively and in the reference alike.
 """
 
 from __future__ import annotations
@@ -46,6 +51,7 @@ LIFT_SUCCESS = 0.03
 # TABLE_FORCE_LIMIT (common.cost, 25 N): a grasp that presses the hand into the table harder is not valid.
 # The scripted grasps do not touch the table at all; a goal driven 2 cm into it exceeds the limit (tests).
 THUMB = FINGERS.index("thumb")
+MAX_REACH = 5.0  # metres from the table centre: farther is not a grasp trajectory (and would diverge)
 
 
 @dataclass(frozen=True)
@@ -241,6 +247,12 @@ def simulate_reference(
         mujoco.mj_resetData(m, d)
         mujoco.mj_setState(m, d, episode.initial_state[r], full)
         for t in range(n):
+            if d.warning.number.any():  # diverged (MuJoCo reset the data): hold the last outputs, as natively
+                sensordata[r, t:] = d.sensordata
+                if states is not None:
+                    mujoco.mj_getState(m, d, states[r, t], full)
+                    states[r, t + 1 :] = states[r, t]
+                break
             mujoco.mj_setState(m, d, episode.control[r, t], CONTROL_SPEC)
             mujoco.mj_step(m, d)
             sensordata[r, t] = d.sensordata
@@ -319,6 +331,12 @@ def _check_trajectories(trajectories: ArrayLike) -> Array:
         bad = np.argwhere(~np.isfinite(a))[0]
         raise ValueError(
             f"trajectories contain NaN or infinite values (first at roll-out {bad[0]}, step {bad[1]})"
+        )
+    far = np.abs(a[:, :, :3]) > MAX_REACH
+    if far.any():
+        bad = np.argwhere(far)[0]
+        raise ValueError(
+            f"trajectories leave the scene: |position| > {MAX_REACH} m at roll-out {bad[0]}, step {bad[1]}"
         )
     return a
 

@@ -115,6 +115,10 @@ def test_bad_values_name_the_problem(box, simulator):
     inf[1, 7, 3] = np.inf
     with pytest.raises(ValueError, match="roll-out 1, step 7"):
         simulator.run(inf, policy.dt, timing)
+    far = traj.copy()
+    far[0, 3, 1] = 40.0
+    with pytest.raises(ValueError, match=r"leave the scene.*roll-out 0, step 3"):
+        simulator.run(far, policy.dt, timing)
     for dt in (0.0, -0.01, np.nan):
         with pytest.raises(ValueError, match="dt must be"):
             simulator.run(traj, dt, timing)

@@ -1,0 +1,83 @@
+"""Grasp roll-out speed: native batches (``mujoco.rollout``) against a plain Python ``mj_step`` loop.
+
+Run: ``python bench/sim.py`` (part of ``make bench``). Four-second roll-outs (2 s DMP reach of the scripted
+box demonstration, then close, hold, lift, hold) with a different object pose in each roll-out, in the
+default scene (all five objects) and, with ``--alone``, in a scene holding only the target. Batches of 7
+and 64 on 1 and 2 threads; each number is the median of ``--repeats`` runs. The Python loop steps the same
+controls through ``mj_setState`` + ``mj_step`` on one thread (its rate does not depend on the batch size,
+so it is measured once on 7 roll-outs). Targets (issue "core"): native ≥ 1.5× the Python loop on 2
+threads, and ≥ 10 roll-outs/s per core.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from common import dmp
+from common.operator import scripted_demo, split_demo
+from common.scene import Scene, build_scene
+from common.sim import Episode, GraspSimulator, build_episode, simulate_reference
+
+
+def episode(scene: Scene, batch: int, seed: int = 0) -> Episode:
+    """``batch`` roll-outs of the box demonstration's DMP, the object up to 2 cm off in each."""
+    reach, timing = split_demo(scripted_demo(scene.target, scene.target_pose))
+    policy = dmp.fit(reach.times, reach.poses)
+    trajectory = policy.rollout()[1]
+    rng = np.random.default_rng(seed)
+    objects = np.repeat(scene.target_pose[None], batch, axis=0)
+    objects[:, :2] += rng.uniform(-0.02, 0.02, (batch, 2))
+    return build_episode(scene, np.repeat(trajectory[None], batch, axis=0), policy.dt, timing, objects)
+
+
+def median_seconds(fn: Callable[[], object], repeats: int) -> float:
+    samples = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        samples.append(time.perf_counter() - start)
+    return statistics.median(samples)
+
+
+def table(scene: Scene, repeats: int) -> list[str]:
+    """One line per (batch, threads): roll-outs/s native, per thread, Python loop, ratio."""
+    python_rate = 7 / median_seconds(lambda: simulate_reference(scene, episode(scene, 7)), repeats)
+    seconds = float(episode(scene, 1).nstep * scene.model.opt.timestep)
+    lines = [
+        f"scene: {', '.join(scene.objects)} (target {scene.target}); {seconds:.1f} s roll-outs",
+        f"{'batch':>5} {'threads':>7} {'native/s':>9} {'per core':>9} {'python/s':>9} {'ratio':>6}",
+    ]
+    for batch in (7, 64):
+        ep = episode(scene, batch)
+        for threads in (1, 2):
+            with GraspSimulator(scene, nthread=threads) as sim:
+                sim.rollout(ep)  # warm-up (thread pool, caches)
+                rate = batch / median_seconds(lambda s=sim, e=ep: s.rollout(e), repeats)
+            lines.append(
+                f"{batch:>5} {threads:>7} {rate:>9.1f} {rate / threads:>9.1f} {python_rate:>9.1f} "
+                f"{rate / python_rate:>5.2f}×"
+            )
+    return lines
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--alone", action="store_true", help="also time a scene holding only the target")
+    args = parser.parse_args()
+    scenes = [build_scene("box")]
+    if args.alone:
+        scenes.append(build_scene("box", objects=["box"]))
+    for i, scene in enumerate(scenes):
+        if i:
+            print()
+        print("\n".join(table(scene, args.repeats)))
+
+
+if __name__ == "__main__":
+    main()
