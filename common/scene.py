@@ -166,7 +166,8 @@ class Scene:
     3-vectors of the net hand–table and hand–object contact forces (world frame);
     ``object_pos_adr``/``object_quat_adr`` the target's body-frame position and orientation;
     ``hand_pos_adr`` the hand's root (tool point) position. ``mocap_id`` indexes ``MjData.mocap_pos``;
-    ``object_body_ids``/``object_qpos_adrs`` and ``rest_heights`` are by object name.
+    ``object_body_ids``, ``object_joint_ids`` (free joints), ``object_qpos_adrs`` and ``rest_heights``
+    are by object name.
     """
 
     model: mujoco.MjModel
@@ -177,6 +178,7 @@ class Scene:
     hand_body_id: int
     hand_qpos_adr: int
     object_body_ids: Mapping[str, int]
+    object_joint_ids: Mapping[str, int]
     object_qpos_adrs: Mapping[str, int]
     finger_contact_adr: IntArray
     table_force_adr: int
@@ -514,14 +516,23 @@ def _add_sensors(spec: mujoco.MjSpec, target: str) -> None:
 def _describe(
     model: mujoco.MjModel, target: str, names: tuple[str, ...], poses: Mapping[str, Array]
 ) -> Scene:
-    def body(n: str) -> int:
-        return int(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n))
+    def find(kind: mujoco.mjtObj, n: str) -> int:
+        i = int(mujoco.mj_name2id(model, kind, n))
+        if i < 0:  # a builder bug, not a user error: every name below is created by this module
+            raise RuntimeError(f"the grasp scene has no {kind.name} named {n!r}")
+        return i
 
-    def qadr(joint: str) -> int:
-        return int(model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, joint)])
+    def body(n: str) -> int:
+        return find(mujoco.mjtObj.mjOBJ_BODY, n)
+
+    def joint(n: str) -> int:
+        return find(mujoco.mjtObj.mjOBJ_JOINT, n)
+
+    def qadr(n: str) -> int:
+        return int(model.jnt_qposadr[joint(n)])
 
     def sadr(n: str) -> int:
-        return int(model.sensor_adr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, n)])
+        return int(model.sensor_adr[find(mujoco.mjtObj.mjOBJ_SENSOR, n)])
 
     return Scene(
         model=model,
@@ -532,6 +543,7 @@ def _describe(
         hand_body_id=body(HAND_BODY),
         hand_qpos_adr=qadr(f"{HAND_BODY}_free"),
         object_body_ids={n: body(n) for n in names},
+        object_joint_ids={n: joint(f"{n}_free") for n in names},
         object_qpos_adrs={n: qadr(f"{n}_free") for n in names},
         finger_contact_adr=np.array([sadr(f"{f}_contact") for f in FINGERS], dtype=np.int64),
         table_force_adr=sadr("table_force"),

@@ -29,6 +29,7 @@ steps, natively and in the reference alike.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 
 import mujoco
@@ -38,7 +39,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from common import frames
 from common.cost import TABLE_FORCE_LIMIT
-from common.scene import FINGERS, Scene
+from common.scene import FINGERS, Scene, build_scene
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -171,8 +172,20 @@ class GraspSimulator:
     """Runs batches of grasp roll-outs in one scene with a pool of ``nthread`` threads.
 
     Build it once and reuse it (a farm worker keeps one): the model, the per-thread ``MjData`` and the
-    thread pool live as long as the simulator. Use as a context manager or call :meth:`close`.
+    thread pool live as long as the simulator. Use as a context manager or call :meth:`close`. One
+    simulator serves one caller at a time (its ``MjData`` are reused by every batch).
     """
+
+    @classmethod
+    def build(
+        cls,
+        target: str = "box",
+        nthread: int = 1,
+        object_poses: Mapping[str, ArrayLike] | None = None,
+        objects: Sequence[str] | None = None,
+    ) -> GraspSimulator:
+        """Build the scene (:func:`common.scene.build_scene`) and a simulator for it."""
+        return cls(build_scene(target, object_poses, objects), nthread)
 
     def __init__(self, scene: Scene, nthread: int = 1) -> None:
         if not isinstance(nthread, int) or nthread < 1:

@@ -70,6 +70,12 @@ def test_options_and_contents(box_scene):
     pos = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, "object_pos")
     assert m.sensor_objtype[pos] == mujoco.mjtObj.mjOBJ_XBODY
     assert box_scene.rest_heights["box"] == pytest.approx(OBJECTS["box"].size[2])
+    for name in box_scene.objects:
+        j = box_scene.object_joint_ids[name]
+        assert (
+            m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE and m.jnt_bodyid[j] == box_scene.object_body_ids[name]
+        )
+        assert m.jnt_qposadr[j] == box_scene.object_qpos_adrs[name]
 
 
 def test_object_names_and_kinds():

@@ -83,6 +83,8 @@ def test_simulator_is_reusable_and_refuses_use_after_close(box):
         sim.run(trajectories, policy.dt, timing)
     with pytest.raises(ValueError, match="nthread"):
         GraspSimulator(scene, nthread=0)
+    with GraspSimulator.build("cylinder", objects=["cylinder"]) as alone:
+        assert alone.scene.target == "cylinder" and alone.scene.objects == ("cylinder",)
 
 
 def test_demonstrated_grasp_lifts_the_box_with_every_finger(box, simulator):
