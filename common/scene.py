@@ -35,11 +35,13 @@ The model is built once; per-episode object poses go into the initial state (:me
 so a farm worker builds its scene once and may draw a different object pose for every roll-out.
 
 How forgiving the hand is (tuned to DESIGN §7's measurements on a floating hand; the scripted 2 s
-demonstration decoded for the perceived pose, the object actually off by 1–5 cm in eight directions):
-nothing fails at 1–2 cm; at 3 cm the box fails in 4 of 8 directions (those across the grasp, ±y, where a
-fingertip or the thumb lands on the box, and the two diagonals towards the thumb), the cylinder in 2–3 of 8
-(along the finger row, where the thumb slides off its side); at 4 cm the box fails in 4 and the cylinder in
-all 8; at 5 cm the box in 6. Errors along the finger row cost fingers before they cost the grasp.
+demonstration decoded for the perceived pose, the object actually off by 1–5 cm in eight directions, 0° =
++x along the finger row, 90° = +y towards the fingers): nothing fails at 1–2 cm; at 3 cm the box fails in
+4 of 8 directions (90°, 225°, 270°, 315°: across the grasp, where a fingertip or the thumb lands on the box),
+the cylinder in 3 (0°, 90°, 180°: along the row the thumb slides off its round side), the cube in none; at
+4 cm the box fails in 4, the cylinder in 8, the cube in 3; at 5 cm the box and the cube in 6. Errors along
+the finger row cost fingers before they cost the grasp. Moving the object (with the goal moved with it)
+costs nothing: every shift up to ±40 cm in x or y and every yaw up to ±90° grasps with five fingers.
 """
 
 from __future__ import annotations
@@ -304,7 +306,9 @@ def _set_options(spec: mujoco.MjSpec) -> None:
 def _add_visuals(spec: mujoco.MjSpec) -> None:
     spec.visual.global_.offwidth = 1280
     spec.visual.global_.offheight = 960
-    spec.worldbody.add_light(pos=[0.0, -0.4, 1.5], dir=[0.0, 0.3, -1.0], castshadow=False)
+    spec.visual.headlight.ambient = [0.35, 0.35, 0.35]
+    spec.visual.headlight.diffuse = [0.45, 0.45, 0.45]
+    spec.worldbody.add_light(pos=[0.3, -0.5, 1.5], dir=[-0.2, 0.3, -1.0], castshadow=True)
     spec.worldbody.add_camera(
         name="overview", pos=[0.55, -0.75, 0.55], xyaxes=[0.8, 0.6, 0.0, -0.25, 0.33, 0.91]
     )
