@@ -39,7 +39,7 @@ from numpy.typing import ArrayLike, NDArray
 from common import dmp
 from common.cost import CostTerms, rollout_cost
 from common.operator import scripted_demo, split_demo
-from common.scene import OBJECT_KINDS, Scene, build_scene, resolve_object
+from common.scene import FINGERS, OBJECT_KINDS, Scene, build_scene, resolve_object
 from common.sim import Episode, GraspResult, GraspSimulator, GraspTiming, build_episode, evaluate
 
 log = logging.getLogger(__name__)
@@ -65,21 +65,26 @@ class DemoOutcome:
     def success(self) -> bool:
         return bool(self.result.success[0])
 
+    @property
+    def contacts_end(self) -> dict[str, bool]:
+        """Which fingers touch the object at the end."""
+        return {f: bool(c) for f, c in zip(FINGERS, self.result.contacts_end[0], strict=True)}
+
     def to_json(self) -> dict[str, object]:
         """A JSON-ready summary: ``success``, ``fingers``, ``lifted`` (metres), ``cost`` (total) and more."""
-        row = self.result.row(0)
+        r = self.result
         return {
             "object": self.target,
             "shift": list(self.shift),
             "goal_transform": self.transform,
-            "success": row["success"],
-            "fingers": row["fingers"],
-            "fingers_end": row["fingers_end"],
-            "contacts_end": row["contacts_end"],
-            "lifted": round(float(row["lift"]), 4),
-            "displacement": round(float(row["displacement"]), 4),
-            "max_table_force": round(float(row["max_table_force"]), 2),
-            "max_object_force": round(float(row["max_object_force"]), 2),
+            "success": self.success,
+            "fingers": int(r.fingers[0]),
+            "fingers_end": int(r.fingers_end[0]),
+            "contacts_end": self.contacts_end,
+            "lifted": round(float(r.lift[0]), 4),
+            "displacement": round(float(r.displacement[0]), 4),
+            "max_table_force": round(float(r.max_table_force[0]), 2),
+            "max_object_force": round(float(r.max_object_force[0]), 2),
             "cost": round(float(self.cost.total[0]), 5),
             "cost_terms": {k: round(v, 5) for k, v in self.cost.row(0).items()},
             "demo_object_pose": _rounded(self.demo_pose),
@@ -210,17 +215,17 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _summary(o: DemoOutcome) -> str:
-    j = o.to_json()
-    contacts = ", ".join(f for f, c in j["contacts_end"].items() if c) or "none"  # type: ignore[union-attr]
+    r, c = o.result, o.cost
+    contacts = ", ".join(f for f, touching in o.contacts_end.items() if touching) or "none"
     lines = [
         f"object        {o.target} moved by ({o.shift[0]:+.3f}, {o.shift[1]:+.3f}) m "
         f"({'goal moved with it' if o.transform else 'goal not transformed'})",
         f"grasp         {'SUCCESS' if o.success else 'FAILED'}",
-        f"fingers       {j['fingers']} of 5 at most during closing and lifting; at the end: {contacts}",
-        f"lifted        {j['lifted']:.3f} m (object moved {j['displacement']:.3f} m sideways)",
-        f"table force   {j['max_table_force']:.1f} N at most",
-        f"cost          {j['cost']:.4f} (fingers {o.cost.fingers[0]:.2f}, table {o.cost.table[0]:.3f}, "
-        f"acceleration {o.cost.accel[0]:.4f}, control {o.cost.control[0]:.4f})",
+        f"fingers       {r.fingers[0]} of 5 at most during closing and lifting; at the end: {contacts}",
+        f"lifted        {r.lift[0]:.3f} m (object moved {r.displacement[0]:.3f} m sideways)",
+        f"table force   {r.max_table_force[0]:.1f} N at most",
+        f"cost          {c.total[0]:.4f} (fingers {c.fingers[0]:.2f}, table {c.table[0]:.3f}, "
+        f"acceleration {c.accel[0]:.4f}, control {c.control[0]:.4f})",
     ]
     if o.render is not None:
         lines.append(f"picture       {o.render}")

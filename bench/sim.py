@@ -15,6 +15,7 @@ import argparse
 import statistics
 import time
 from collections.abc import Callable
+from functools import partial
 
 import numpy as np
 
@@ -57,7 +58,7 @@ def table(scene: Scene, repeats: int) -> list[str]:
         for threads in (1, 2):
             with GraspSimulator(scene, nthread=threads) as sim:
                 sim.rollout(ep)  # warm-up (thread pool, caches)
-                rate = batch / median_seconds(lambda s=sim, e=ep: s.rollout(e), repeats)
+                rate = batch / median_seconds(partial(sim.rollout, ep), repeats)
             lines.append(
                 f"{batch:>5} {threads:>7} {rate:>9.1f} {rate / threads:>9.1f} {python_rate:>9.1f} "
                 f"{rate / python_rate:>5.2f}×"

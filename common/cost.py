@@ -190,9 +190,9 @@ def rollout_cost(
         raise ValueError(
             f"fingers and max_table_force must have shape ({b},), got {phi.shape} and {table.shape}"
         )
-    if (weights is None) != (features is None):
-        raise ValueError("the control term needs both the DMP weights and the basis features")
-    if weights is None:
+    if weights is None or features is None:
+        if (weights is None) != (features is None):
+            raise ValueError("the control term needs both the DMP weights and the basis features")
         control = np.zeros((b, n))
     else:
         control = control_steps(weights, features, dt, c)

@@ -318,8 +318,8 @@ def _grasp_profiles(timing: GraspTiming, h: float) -> tuple[Array, Array]:
 
 def min_jerk(s: ArrayLike) -> Array:
     """The minimum-jerk profile ``10 s³ − 15 s⁴ + 6 s⁵`` on ``s ∈ [0, 1]``."""
-    s = np.clip(np.asarray(s, dtype=float), 0.0, 1.0)
-    return s**3 * (10.0 - 15.0 * s + 6.0 * s**2)
+    u = np.clip(np.asarray(s, dtype=float), 0.0, 1.0)
+    return u**3 * (10.0 - 15.0 * u + 6.0 * u**2)
 
 
 def _resample(traj: Array, dt: float, h: float) -> Array:

@@ -11,14 +11,14 @@ from common.operator import scripted_demo, split_demo
 from common.scene import OBJECTS
 
 
-def _line(b=2, n=101, dt=0.01, speed=0.1):
+def _line(b: int = 2, n: int = 101, dt: float = 0.01, speed: float = 0.1) -> tuple[np.ndarray, float]:
     t = np.arange(n) * dt
     poses = np.zeros((b, n, 6))
     poses[:, :, 0] = speed * t
     return poses, dt
 
 
-def test_finger_term_is_one_minus_fingers_over_five():
+def test_finger_term_is_one_minus_fingers_over_five() -> None:
     assert cost.finger_cost([0, 1, 4, 5]) == pytest.approx([1.0, 0.8, 0.2, 0.0])
     with pytest.raises(ValueError, match="between 0 and 5"):
         cost.finger_cost([6])
@@ -26,7 +26,7 @@ def test_finger_term_is_one_minus_fingers_over_five():
         cost.finger_cost(3)
 
 
-def test_acceleration_of_a_constant_velocity_line_is_only_its_start_and_stop():
+def test_acceleration_of_a_constant_velocity_line_is_only_its_start_and_stop() -> None:
     poses, dt = _line()
     steps = cost.acceleration_steps(poses, dt)
     assert steps.shape == (2, 101)
@@ -36,7 +36,7 @@ def test_acceleration_of_a_constant_velocity_line_is_only_its_start_and_stop():
     assert np.allclose(cost.acceleration_steps(np.zeros((1, 5, 6)), dt), 0.0)
 
 
-def test_terms_add_up_and_per_step_costs_sum_to_the_totals():
+def test_terms_add_up_and_per_step_costs_sum_to_the_totals() -> None:
     poses, dt = _line()
     w = np.random.default_rng(0).normal(size=(2, 6, 7))
     g = np.abs(np.random.default_rng(1).normal(size=(101, 7)))
@@ -54,7 +54,7 @@ def test_terms_add_up_and_per_step_costs_sum_to_the_totals():
     assert set(terms.row(1)) == {"total", "fingers", "table", "accel", "control"}
 
 
-def test_projected_control_term_prices_the_forcing_of_each_step():
+def test_projected_control_term_prices_the_forcing_of_each_step() -> None:
     w = np.random.default_rng(2).normal(size=(1, 6, 5))
     g = np.abs(np.random.default_rng(3).normal(size=(4, 5)))
     r = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
@@ -68,7 +68,7 @@ def test_projected_control_term_prices_the_forcing_of_each_step():
         CostWeights(control=0.0, projected=True)
 
 
-def test_table_penalty_grows_with_force_and_saturates():
+def test_table_penalty_grows_with_force_and_saturates() -> None:
     p = cost.table_penalty([0.0, 5.0, 25.0, 50.0, 800.0])
     assert p[0] == 0.0 and p[1] < 0.05
     assert np.all(np.diff(p) >= 0)
@@ -79,7 +79,7 @@ def test_table_penalty_grows_with_force_and_saturates():
 
 
 @pytest.mark.parametrize("target", ["box", "cylinder", "cube1"])
-def test_smoothness_never_outweighs_a_finger_on_real_demonstrations(target):
+def test_smoothness_never_outweighs_a_finger_on_real_demonstrations(target: str) -> None:
     """With w_a as chosen, the demonstrated reach (with or without tremor) costs well under a finger (0.2)."""
     pose = OBJECTS[target].default_pose
     for tremor, rng in ((0.0, None), (0.001, np.random.default_rng(4))):
@@ -90,7 +90,7 @@ def test_smoothness_never_outweighs_a_finger_on_real_demonstrations(target):
         assert 0.002 < terms.accel[0] < 0.05, (target, tremor, terms.accel[0])
 
 
-def test_bad_inputs_are_refused():
+def test_bad_inputs_are_refused() -> None:
     poses, dt = _line()
     with pytest.raises(ValueError, match=r"\(B, N, 6\)"):
         rollout_cost(poses[0], dt, [5], [0.0])

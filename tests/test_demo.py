@@ -10,8 +10,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from numpy.typing import ArrayLike
 
-from avatar_station.demo import decode, demonstrate, main, run_demo
+from avatar_station.demo import Demonstrated, decode, demonstrate, main, run_demo
 from common.scene import build_scene
 from common.sim import GraspSimulator
 
@@ -20,11 +21,11 @@ DIRECTIONS = np.arange(8) * np.pi / 4  # 0°, 45°, … 315°; 90° is +y (towar
 
 
 @pytest.fixture(scope="module")
-def box_demo():
+def box_demo() -> Demonstrated:
     return demonstrate("box")
 
 
-def _offsets(demo, offsets):
+def _offsets(demo: Demonstrated, offsets: ArrayLike) -> np.ndarray:
     """Object poses: the demo pose moved by ``offsets`` ``(B, 2)`` (x, y) or ``(B, 6)``."""
     o = np.asarray(offsets, dtype=float)
     poses = np.repeat(demo.demo_pose[None], len(o), axis=0)
@@ -32,12 +33,12 @@ def _offsets(demo, offsets):
     return poses
 
 
-def _circle(radius):
+def _circle(radius: float) -> np.ndarray:
     return radius * np.stack([np.cos(DIRECTIONS), np.sin(DIRECTIONS)], axis=1)
 
 
 @pytest.mark.parametrize("target", ["box", "cylinder"])
-def test_demonstration_replayed_through_the_dmp_grasps_with_at_least_four_fingers(target):
+def test_demonstration_replayed_through_the_dmp_grasps_with_at_least_four_fingers(target: str) -> None:
     outcome = run_demo(target)
     assert outcome.success
     assert outcome.result.fingers[0] >= 4 and outcome.result.fingers_end[0] >= 4
@@ -45,7 +46,7 @@ def test_demonstration_replayed_through_the_dmp_grasps_with_at_least_four_finger
     assert outcome.cost.total[0] < 0.2
 
 
-def test_goal_transform_is_what_makes_a_moved_object_graspable(box_demo):
+def test_goal_transform_is_what_makes_a_moved_object_graspable(box_demo: Demonstrated) -> None:
     shifts = np.array([[0.08, 0.0], [0.0, 0.08], [0.08, 0.05]])
     objects = _offsets(box_demo, shifts)
     plain = np.stack([decode(box_demo, o, transform=False) for o in objects])
@@ -58,7 +59,7 @@ def test_goal_transform_is_what_makes_a_moved_object_graspable(box_demo):
     assert np.all(with_transform.success) and np.all(with_transform.fingers == 5)
 
 
-def test_perception_error_across_the_grasp_breaks_the_dmp_alone(box_demo):
+def test_perception_error_across_the_grasp_breaks_the_dmp_alone(box_demo: Demonstrated) -> None:
     """Decoded for the perceived pose, executed on an object 1 cm or 4 cm off in eight directions."""
     trajectory = decode(box_demo, box_demo.demo_pose)
     objects = _offsets(box_demo, np.concatenate([_circle(0.01), _circle(0.04)]))
@@ -72,7 +73,7 @@ def test_perception_error_across_the_grasp_breaks_the_dmp_alone(box_demo):
     assert np.all(r.max_table_force[r.success] <= 25.0)
 
 
-def test_cli_prints_exactly_one_json_object(capsys):
+def test_cli_prints_exactly_one_json_object(capsys: pytest.CaptureFixture[str]) -> None:
     status = main(["--object", "cylinder", "--shift", "0.05", "-0.04", "--json"])
     out = capsys.readouterr().out
     assert status == 0
@@ -83,13 +84,13 @@ def test_cli_prints_exactly_one_json_object(capsys):
     assert report["object_pose"][:2] == pytest.approx([0.05, 0.26])
 
 
-def test_cli_summary_and_failure_status(capsys):
+def test_cli_summary_and_failure_status(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["--object", "box", "--shift", "0.08", "0.0", "--no-transform"]) == 1
     out = capsys.readouterr().out
     assert "FAILED" in out and "goal not transformed" in out
 
 
-def test_cli_refuses_bad_arguments(capsys):
+def test_cli_refuses_bad_arguments(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as exc:
         main(["--object", "sphere"])
     assert exc.value.code == 2
@@ -98,7 +99,7 @@ def test_cli_refuses_bad_arguments(capsys):
     assert main(["--shift", "2.0", "0"]) == 2
 
 
-def test_render_writes_a_png_of_the_final_grasp(tmp_path):
+def test_render_writes_a_png_of_the_final_grasp(tmp_path: Path) -> None:
     """Offscreen, in a fresh process (the GL backend is chosen when MuJoCo is imported)."""
     target = tmp_path / "pictures" / "grasp.png"
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
@@ -117,7 +118,7 @@ def test_render_writes_a_png_of_the_final_grasp(tmp_path):
 
 
 @pytest.mark.parametrize("target", ["box", "cylinder"])
-def test_floating_hand_absorbs_every_shift_with_the_goal_transform(target):
+def test_floating_hand_absorbs_every_shift_with_the_goal_transform(target: str) -> None:
     """DESIGN §7: shifts up to ±40 cm in x and y and yaws up to ±90° all succeed, with five fingers."""
     demo = demonstrate(target)
     steps = np.linspace(-0.4, 0.4, 9)

@@ -16,7 +16,7 @@ from common.sim import GraspTiming
 BOX = OBJECTS["box"].default_pose
 
 
-def test_demonstration_approaches_descends_closes_and_lifts():
+def test_demonstration_approaches_descends_closes_and_lifts() -> None:
     demo = scripted_demo("box", BOX)
     t, p, g = demo.times, demo.poses, demo.grip
     assert t.shape == (401,) and p.shape == (401, 6) and g.shape == (401,)
@@ -33,7 +33,7 @@ def test_demonstration_approaches_descends_closes_and_lifts():
     assert np.all(np.linalg.norm(np.diff(p[:, :3], axis=0), axis=1) < 0.01)  # smooth: < 1 m/s
 
 
-def test_demonstration_turns_to_the_object_yaw():
+def test_demonstration_turns_to_the_object_yaw() -> None:
     turned = BOX + np.array([0.05, 0.1, 0.0, 0.0, 0.0, 0.7])
     demo = scripted_demo("box", turned, rate=200.0)
     assert np.allclose(np.diff(demo.times), 0.005)
@@ -41,7 +41,7 @@ def test_demonstration_turns_to_the_object_yaw():
     assert np.allclose(demo.poses[400, :2], turned[:2])
 
 
-def test_split_gives_the_reach_and_the_grasp_timing():
+def test_split_gives_the_reach_and_the_grasp_timing() -> None:
     demo = scripted_demo("cylinder")
     reach, timing = split_demo(demo)
     assert reach.times[-1] == pytest.approx(2.0) and reach.poses.shape == (201, 6)
@@ -56,7 +56,7 @@ def test_split_gives_the_reach_and_the_grasp_timing():
     assert timing.settle_duration == pytest.approx(expected.settle_duration, abs=0.02)
 
 
-def test_split_follows_a_differently_paced_demonstration():
+def test_split_follows_a_differently_paced_demonstration() -> None:
     pace = OperatorTiming(approach=1.2, descent=0.6, close=0.4, hold=0.5, lift=1.0, lift_height=0.06)
     reach, timing = split_demo(scripted_demo("box", BOX, timing=pace))
     assert reach.duration == pytest.approx(1.8)
@@ -66,7 +66,7 @@ def test_split_follows_a_differently_paced_demonstration():
     assert timing.lift_height == pytest.approx(0.06, abs=1e-3)
 
 
-def test_tremor_is_seeded_small_and_optional():
+def test_tremor_is_seeded_small_and_optional() -> None:
     a = scripted_demo("box", BOX, tremor=0.001, rng=np.random.default_rng(7))
     b = scripted_demo("box", BOX, tremor=0.001, rng=np.random.default_rng(7))
     c = scripted_demo("box", BOX, tremor=0.001, rng=np.random.default_rng(8))
@@ -81,7 +81,7 @@ def test_tremor_is_seeded_small_and_optional():
         scripted_demo("box", BOX, tremor=0.001)
 
 
-def test_bad_inputs_are_refused():
+def test_bad_inputs_are_refused() -> None:
     with pytest.raises(ValueError, match="unknown object"):
         scripted_demo("teapot", BOX)
     with pytest.raises(ValueError, match="6-D pose"):
@@ -107,7 +107,7 @@ def test_bad_inputs_are_refused():
         type(demo)(demo.times, demo.poses, demo.grip * 2)
 
 
-def test_operator_stands_on_common_only():
+def test_operator_stands_on_common_only() -> None:
     tree = ast.parse(Path(operator_module.__file__).read_text())
     imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
     imported |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}

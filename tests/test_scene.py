@@ -13,6 +13,7 @@ from common.scene import (
     OBJECTS,
     PALM_HEIGHT,
     TIMESTEP,
+    Scene,
     build_scene,
     grasp_pose,
     resolve_object,
@@ -23,11 +24,17 @@ MOCAP = mujoco.mjtState.mjSTATE_MOCAP_POS | mujoco.mjtState.mjSTATE_MOCAP_QUAT
 
 
 @pytest.fixture(scope="module")
-def box_scene():
+def box_scene() -> Scene:
     return build_scene("box")
 
 
-def _settle(scene, hand_pose, object_pose=None, steps=250, grip=0.0):
+def _settle(
+    scene: Scene,
+    hand_pose: np.ndarray,
+    object_pose: np.ndarray | None = None,
+    steps: int = 250,
+    grip: float = 0.0,
+) -> mujoco.MjData:
     """Hold the hand (and its mocap target) at ``hand_pose`` for ``steps`` steps; return the data."""
     m = scene.model
     d = mujoco.MjData(m)
@@ -40,14 +47,14 @@ def _settle(scene, hand_pose, object_pose=None, steps=250, grip=0.0):
     return d
 
 
-def _fingertip(scene, d, finger):
+def _fingertip(scene: Scene, d: mujoco.MjData, finger: str) -> np.ndarray:
     """World position of the far end of a finger's distal capsule."""
     g = mujoco.mj_name2id(scene.model, mujoco.mjtObj.mjOBJ_GEOM, f"{finger}_3_geom")
     half = scene.model.geom_size[g, 1]
     return d.geom_xpos[g] - d.geom_xmat[g].reshape(3, 3)[:, 2] * half
 
 
-def test_options_and_contents(box_scene):
+def test_options_and_contents(box_scene: Scene) -> None:
     m = box_scene.model
     assert m.opt.timestep == TIMESTEP == 0.002
     assert m.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST
@@ -78,7 +85,7 @@ def test_options_and_contents(box_scene):
         assert m.jnt_qposadr[j] == box_scene.object_qpos_adrs[name]
 
 
-def test_object_names_and_kinds():
+def test_object_names_and_kinds() -> None:
     assert resolve_object("cube") == "cube1"
     assert resolve_object("cube3") == "cube3"
     assert build_scene("cylinder").target == "cylinder"
@@ -94,7 +101,7 @@ def test_object_names_and_kinds():
         build_scene("box", object_poses={"box": [0, 0, np.nan, 0, 0, 0]})
 
 
-def test_worlds_differ_only_in_object_poses(box_scene):
+def test_worlds_differ_only_in_object_poses(box_scene: Scene) -> None:
     moved = OBJECTS["box"].default_pose + np.array([0.05, -0.03, 0.0, 0.0, 0.0, 0.4])
     other = build_scene("box", object_poses={"box": moved})
     a, b = box_scene.model, other.model
@@ -115,7 +122,7 @@ def test_worlds_differ_only_in_object_poses(box_scene):
     assert np.allclose(other.target_pose, moved)
 
 
-def test_objects_rest_at_their_rest_height(box_scene):
+def test_objects_rest_at_their_rest_height(box_scene: Scene) -> None:
     d = _settle(box_scene, np.array([0.0, -0.3, 0.3, 0.0, 0.0, 0.0]))
     for name in box_scene.objects:
         body = box_scene.object_body_ids[name]
@@ -124,7 +131,7 @@ def test_objects_rest_at_their_rest_height(box_scene):
         assert np.allclose(d.xpos[body, :2], OBJECTS[name].default_xy, atol=1e-4), name
 
 
-def test_initial_state_places_hand_and_object(box_scene):
+def test_initial_state_places_hand_and_object(box_scene: Scene) -> None:
     hand = np.array([0.1, -0.2, 0.25, 0.0, 0.0, 0.3])
     obj = np.array([0.05, 0.04, OBJECTS["box"].rest_height, 0.0, 0.0, 0.5])
     m = box_scene.model
@@ -144,7 +151,7 @@ def test_initial_state_places_hand_and_object(box_scene):
         box_scene.initial_states(np.zeros((2, 6)), np.zeros((3, 6)))
 
 
-def test_hand_frame_is_palm_down_with_tool_point_between_fingertips(box_scene):
+def test_hand_frame_is_palm_down_with_tool_point_between_fingertips(box_scene: Scene) -> None:
     pose = np.array([0.0, -0.3, 0.3, 0.0, 0.0, 0.0])
     d = _settle(box_scene, pose)
     hand = d.xpos[box_scene.hand_body_id]
@@ -158,7 +165,7 @@ def test_hand_frame_is_palm_down_with_tool_point_between_fingertips(box_scene):
     assert np.abs(centre).max() < 0.005  # the tool point is between the thumb and the fingers
 
 
-def test_hand_follows_a_turned_mocap_target(box_scene):
+def test_hand_follows_a_turned_mocap_target(box_scene: Scene) -> None:
     pose = np.array([0.1, -0.25, 0.3, 0.2, -0.1, 0.8])
     d = _settle(box_scene, pose, steps=400)
     h = box_scene.hand_body_id
@@ -166,7 +173,7 @@ def test_hand_follows_a_turned_mocap_target(box_scene):
     assert np.allclose(frames.quat_to_euler(d.xquat[h]), pose[3:6], atol=1e-2)
 
 
-def test_closing_the_empty_hand_curls_every_finger(box_scene):
+def test_closing_the_empty_hand_curls_every_finger(box_scene: Scene) -> None:
     pose = np.array([0.0, -0.3, 0.3, 0.0, 0.0, 0.0])
     d_open = _settle(box_scene, pose)
     d_closed = _settle(box_scene, pose, grip=1.0)
@@ -180,7 +187,7 @@ def test_closing_the_empty_hand_curls_every_finger(box_scene):
     assert np.all(d_closed.sensordata[box_scene.finger_contact_adr] == 0)  # nothing to touch up here
 
 
-def test_grasp_pose_moves_and_turns_with_the_object():
+def test_grasp_pose_moves_and_turns_with_the_object() -> None:
     obj = np.array([0.12, -0.07, OBJECTS["box"].rest_height, 0.0, 0.0, 0.6])
     goal = grasp_pose("box", obj)
     assert np.allclose(goal[:2], obj[:2])

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 import pytest
 
 from common import dmp
 from common.cost import TABLE_FORCE_LIMIT
 from common.operator import scripted_demo, split_demo
-from common.scene import build_scene
+from common.scene import Scene, build_scene
 from common.sim import (
     LIFT_SUCCESS,
     GraspSimulator,
@@ -18,9 +20,11 @@ from common.sim import (
     simulate_reference,
 )
 
+BoxSetup = tuple[Scene, dmp.Dmp, GraspTiming]
+
 
 @pytest.fixture(scope="module")
-def box():
+def box() -> BoxSetup:
     """The box scene, a DMP of the scripted box demonstration and its grasp timing."""
     scene = build_scene("box")
     reach, timing = split_demo(scripted_demo("box", scene.target_pose))
@@ -28,16 +32,16 @@ def box():
 
 
 @pytest.fixture(scope="module")
-def simulator(box):
+def simulator(box: BoxSetup) -> Iterator[GraspSimulator]:
     with GraspSimulator(box[0], nthread=2) as sim:
         yield sim
 
 
-def _batch(policy, b):
+def _batch(policy: dmp.Dmp, b: int) -> np.ndarray:
     return np.repeat(policy.rollout()[1][None], b, axis=0)
 
 
-def test_timing_defaults_make_a_four_second_rollout(box):
+def test_timing_defaults_make_a_four_second_rollout(box: BoxSetup) -> None:
     scene, policy, _ = box
     timing = GraspTiming()
     assert timing.duration == pytest.approx(2.0)
@@ -51,7 +55,7 @@ def test_timing_defaults_make_a_four_second_rollout(box):
     assert z[-1] - z[episode.close_step] == pytest.approx(timing.lift_height)
 
 
-def test_native_batch_equals_the_python_loop(box, simulator):
+def test_native_batch_equals_the_python_loop(box: BoxSetup, simulator: GraspSimulator) -> None:
     """Bit for bit, with per-roll-out object poses, on two threads."""
     scene, policy, timing = box
     objects = np.repeat(scene.target_pose[None], 3, axis=0)
@@ -70,7 +74,7 @@ def test_native_batch_equals_the_python_loop(box, simulator):
     assert not np.array_equal(native[0], native[1])
 
 
-def test_simulator_is_reusable_and_refuses_use_after_close(box):
+def test_simulator_is_reusable_and_refuses_use_after_close(box: BoxSetup) -> None:
     scene, policy, timing = box
     trajectories = _batch(policy, 2)
     sim = GraspSimulator(scene, nthread=1)
@@ -87,7 +91,7 @@ def test_simulator_is_reusable_and_refuses_use_after_close(box):
         assert alone.scene.target == "cylinder" and alone.scene.objects == ("cylinder",)
 
 
-def test_demonstrated_grasp_lifts_the_box_with_every_finger(box, simulator):
+def test_demonstrated_grasp_lifts_the_box_with_every_finger(box: BoxSetup, simulator: GraspSimulator) -> None:
     _, policy, timing = box
     r = simulator.run(_batch(policy, 1), policy.dt, timing)
     assert r.success[0] and r.fingers[0] == 5 and r.fingers_end[0] == 5
@@ -105,12 +109,12 @@ def test_demonstrated_grasp_lifts_the_box_with_every_finger(box, simulator):
         (np.full((2, 10, 6), np.nan), "NaN or infinite"),
     ],
 )
-def test_bad_trajectories_are_refused(simulator, bad, match):
+def test_bad_trajectories_are_refused(simulator: GraspSimulator, bad: np.ndarray, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         simulator.run(bad, 0.01)
 
 
-def test_bad_values_name_the_problem(box, simulator):
+def test_bad_values_name_the_problem(box: BoxSetup, simulator: GraspSimulator) -> None:
     _, policy, timing = box
     traj = _batch(policy, 2)
     inf = traj.copy()
@@ -136,7 +140,7 @@ def test_bad_values_name_the_problem(box, simulator):
         GraspTiming(hold_duration=float("nan"))
 
 
-def test_pressing_into_the_table_is_never_a_success(box, simulator):
+def test_pressing_into_the_table_is_never_a_success(box: BoxSetup, simulator: GraspSimulator) -> None:
     """A goal driven into the table still lifts the box, but the contact force voids the grasp."""
     _, policy, timing = box
     drops = np.array([0.0, 0.03, 0.05])
@@ -151,7 +155,7 @@ def test_pressing_into_the_table_is_never_a_success(box, simulator):
     assert np.all(r.max_table_force[r.success] <= TABLE_FORCE_LIMIT)
 
 
-def test_a_missed_object_is_a_failure(box, simulator):
+def test_a_missed_object_is_a_failure(box: BoxSetup, simulator: GraspSimulator) -> None:
     scene, policy, timing = box
     far = scene.target_pose
     far[1] += 0.15  # the object stands 15 cm beside the grasp
@@ -159,7 +163,7 @@ def test_a_missed_object_is_a_failure(box, simulator):
     assert not r.success[0] and r.fingers[0] == 0 and abs(r.lift[0]) < 0.005
 
 
-def test_evaluate_reads_the_sensors(box):
+def test_evaluate_reads_the_sensors(box: BoxSetup) -> None:
     scene, _, _ = box
     n = 20
     data = np.zeros((2, n, scene.model.nsensordata))
