@@ -16,6 +16,7 @@ Downlink (avatar → input): :class:`JobAck`, :class:`JobStatus`, :class:`JobRes
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from enum import StrEnum
 from typing import TYPE_CHECKING, Annotated, Any, Final, Literal
@@ -38,6 +39,7 @@ from common import keys
 
 if TYPE_CHECKING:
     from common.dmp import Dmp
+    from common.sim import GraspTiming as SimGraspTiming
 
 SCHEMA_VERSION: Final = 1
 N_DIMS: Final = 6
@@ -246,13 +248,24 @@ class DmpSpec(WireModel):
 
 
 class GraspTiming(WireModel):
-    """How the hand closes, holds and lifts after the DMP reaches its goal."""
+    """How the hand closes, holds and lifts after the DMP reaches its goal (``common.sim.GraspTiming`` on
+    the wire: same fields, same defaults; :meth:`to_sim` converts)."""
 
-    close_duration: Annotated[float, Field(gt=0.0, le=10.0)] = 0.5
-    hold_duration: Annotated[float, Field(gt=0.0, le=60.0)] = 1.0
-    lift_height: Annotated[float, Field(gt=0.0, le=0.5)] = 0.1
+    close_duration: Annotated[float, Field(gt=0.0, le=10.0)] = 0.6
+    hold_duration: Annotated[float, Field(ge=0.0, le=60.0)] = 0.2
+    lift_height: Annotated[float, Field(ge=0.0, le=0.5)] = 0.10
     """Metres above the grasp pose."""
-    lift_duration: Annotated[float, Field(gt=0.0, le=10.0)] = 1.0
+    lift_duration: Annotated[float, Field(gt=0.0, le=10.0)] = 0.8
+    settle_duration: Annotated[float, Field(ge=0.0, le=60.0)] = 0.4
+
+    @classmethod
+    def from_sim(cls, timing: SimGraspTiming) -> GraspTiming:
+        return cls(**dataclasses.asdict(timing))
+
+    def to_sim(self) -> SimGraspTiming:
+        from common.sim import GraspTiming as SimGraspTiming  # MuJoCo only where a simulation is wanted
+
+        return SimGraspTiming(**self.model_dump())
 
 
 Learner = Literal["pi2", "pibb", "power", "enac"]

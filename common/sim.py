@@ -39,7 +39,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from common import frames
 from common.cost import TABLE_FORCE_LIMIT
-from common.scene import FINGERS, Scene, build_scene
+from common.scene import FINGERS, TIMESTEP, Scene, build_scene
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -147,18 +147,9 @@ def build_episode(
     ramps from open to closed, holds, rises by ``lift_height`` along world ``z`` (minimum jerk) and holds.
     ``object_poses`` ``(B, 6)`` places the target object per roll-out (default: the scene's pose).
     """
-    timing = timing or GraspTiming()
     traj = _check_trajectories(trajectories)
-    step = _check_dt(dt, traj.shape[1])
     b = traj.shape[0]
-    h = float(scene.model.opt.timestep)
-    reach = _resample(traj, step, h)
-    n_reach = reach.shape[1]
-    grip, lift = _grasp_profiles(timing, h)
-    after = np.repeat(reach[:, -1:, :], grip.shape[0], axis=1)
-    after[:, :, 2] += lift[None, :]
-    poses = np.concatenate([reach, after], axis=1)
-    grips = np.concatenate([np.zeros(n_reach), grip])
+    poses, grips, n_reach = commanded_poses(traj, dt, timing, float(scene.model.opt.timestep))
     control = np.empty((b, poses.shape[1], scene.nu + 7))
     control[:, :, : scene.nu] = scene.grip_to_ctrl(grips)[None]
     control[:, :, scene.nu : scene.nu + 3] = poses[:, :, :3]
@@ -166,6 +157,24 @@ def build_episode(
     objs = None if object_poses is None else _check_object_poses(object_poses, b)
     state0 = scene.initial_states(traj[:, 0, :], objs)
     return Episode(initial_state=state0, control=control, close_step=n_reach)
+
+
+def commanded_poses(
+    trajectories: ArrayLike, dt: float, timing: GraspTiming | None = None, step: float = TIMESTEP
+) -> tuple[Array, Array, int]:
+    """The whole commanded tool-point motion of roll-outs, at the physics ``step``: poses ``(B, n, 6)``,
+    the grip channel ``(n,)`` and the number of reach steps. This is what the hand is asked to do (and
+    what the safety envelope judges before a deployment)."""
+    timing = timing or GraspTiming()
+    traj = _check_trajectories(trajectories)
+    reach = _resample(traj, _check_dt(dt, traj.shape[1]), step)
+    n_reach = reach.shape[1]
+    grip, lift = _grasp_profiles(timing, step)
+    after = np.repeat(reach[:, -1:, :], grip.shape[0], axis=1)
+    after[:, :, 2] += lift[None, :]
+    poses = np.concatenate([reach, after], axis=1)
+    grips = np.concatenate([np.zeros(n_reach), grip])
+    return poses, grips, n_reach
 
 
 class GraspSimulator:

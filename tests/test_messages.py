@@ -61,7 +61,8 @@ def test_defaults_are_the_paper_settings() -> None:
         ({"object_pose": ["a"] * 6}, "array_dtype"),
         ({"object_pose": [0.0, float("nan"), 0, 0, 0, 0]}, "non_finite"),
         ({"object_kind": "sphere"}, "literal_error"),
-        ({"grasp": {"lift_height": -0.1}}, "greater_than"),
+        ({"grasp": {"lift_height": -0.1}}, "greater_than_equal"),
+        ({"grasp": {"close_duration": 0.0}}, "greater_than"),
         ({"grasp": {"close_duration": 100.0}}, "less_than_equal"),
         ({"task": {"learner": "sgd"}}, "literal_error"),
         ({"task": {"max_updates": "10"}}, "int_type"),
@@ -127,3 +128,12 @@ def test_json_mode_gives_lists() -> None:
     assert again == r
     schema = m.JobRequest.model_json_schema()
     assert schema["$defs"]["DmpSpec"]["properties"]["weights"]["type"] == "array"
+
+
+def test_grasp_timing_matches_the_simulator() -> None:
+    from common.messages import GraspTiming
+    from common.sim import GraspTiming as SimGraspTiming
+
+    assert GraspTiming().to_sim() == SimGraspTiming()
+    custom = SimGraspTiming(close_duration=0.8, hold_duration=0.0, lift_height=0.05)
+    assert GraspTiming.from_sim(custom).to_sim() == custom
