@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from common.custody import (
     Backoff,
     LatestBySeq,
@@ -22,7 +24,7 @@ def test_backoff_starts_at_twice_the_round_trip_and_doubles_to_a_cap() -> None:
         b.sent(now)
         waits.append(b.next_at - now)
         now = b.next_at
-    assert waits[1] == 2 * waits[0] and waits[2] == 4 * waits[0]
+    assert waits[1] == pytest.approx(2 * waits[0]) and waits[2] == pytest.approx(4 * waits[0])
     assert max(waits) == b.cap
     assert not b.due(now - 1e-9) and b.due(now)
 
@@ -53,7 +55,7 @@ def test_liveness_from_heartbeats() -> None:
     live.heard(now=10.0, seq=1, sent_at=8.7)
     assert live.reachable(10.0 + live.timeout)
     assert not live.reachable(10.0 + live.timeout + 0.01)
-    assert live.peer_clock_offset == -1.3
+    assert live.peer_clock_offset == pytest.approx(-1.3)
     assert live.as_dict(11.0)["reachable"] is True
 
 
