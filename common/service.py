@@ -8,17 +8,70 @@ main thread keeps the signal handlers and the work never waits on a request.
 
 from __future__ import annotations
 
+import hmac
+import ipaddress
 import logging
 import os
 import signal
 import sys
 import threading
 import time
-from typing import Any
+from collections.abc import Callable
+from typing import Annotated, Any
 
 import uvicorn
+from fastapi import Header, HTTPException
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 log = logging.getLogger(__name__)
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class HttpSettings(BaseModel):
+    """Where a daemon serves HTTP, and the bearer token of its state-changing endpoints.
+
+    Loopback by default. A daemon refuses to start on any other address without a token: endpoints that
+    change state must never be open to a network by accident.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    host: str = "127.0.0.1"
+    port: Annotated[int, Field(ge=0, le=65535)] = 0
+    token: str = ""
+    """Bearer token for endpoints that change state; without one they are disabled."""
+
+    @model_validator(mode="after")
+    def _exposure(self) -> HttpSettings:
+        if not is_loopback(self.host) and not self.token:
+            raise ValueError(
+                f"http.host {self.host!r} is not a loopback address: set http.token so that state-changing "
+                "endpoints are not open to the network"
+            )
+        return self
+
+
+def bearer_guard(token: str) -> Callable[[str | None], None]:
+    """A FastAPI dependency refusing requests without ``Authorization: Bearer <token>`` (401) or with a
+    wrong one (403); with no token configured every state-changing request is refused (403)."""
+
+    def guard(authorization: Annotated[str | None, Header()] = None) -> None:
+        if not token:
+            raise HTTPException(403, "state-changing endpoints are disabled: no http.token is configured")
+        if authorization is None or not authorization.startswith("Bearer "):
+            raise HTTPException(401, "missing bearer token", headers={"WWW-Authenticate": "Bearer"})
+        if not hmac.compare_digest(authorization.removeprefix("Bearer ").strip(), token):
+            raise HTTPException(403, "wrong bearer token")
+
+    return guard
 
 
 def configure_logging(level: str = "INFO") -> None:

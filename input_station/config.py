@@ -1,0 +1,53 @@
+"""The input station's settings: one TOML file, validated at start-up, every field with a safe default.
+
+::
+
+    site = "input"
+    store = "input.sqlite"             # the job book (SQLite, WAL)
+    expected_delay = 1.3               # one-way delay to the remote site, seconds (timeouts derive from it)
+    n_basis = 50                       # DMP basis functions per dimension
+
+    [zenoh]                            # this site's Zenoh domain (common.zenoh_config.ZenohSettings)
+    listen = ["tcp/127.0.0.1:7461"]
+
+    [http]
+    host = "127.0.0.1"
+    port = 8460
+    token = ""                         # bearer token for uploads and cancels (without one they are refused)
+
+    [task]                             # default task settings of new jobs (common.messages.TaskSettings)
+    learner = "pi2"
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from common.messages import TaskSettings
+from common.service import HttpSettings
+from common.zenoh_config import INPUT_ENDPOINT, ZenohSettings
+
+
+def _default_zenoh() -> ZenohSettings:
+    return ZenohSettings(listen=[INPUT_ENDPOINT])
+
+
+class InputHttp(HttpSettings):
+    port: Annotated[int, Field(ge=0, le=65535)] = 8460
+
+
+class InputConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    site: Annotated[str, Field(pattern=r"^[a-z][a-z0-9_\-]{0,31}$")] = "input"
+    store: Path = Path("input.sqlite")
+    expected_delay: Annotated[float, Field(ge=0.0, le=86_400.0)] = 0.001
+    n_basis: Annotated[int, Field(ge=1, le=500)] = 50
+    max_message_size: Annotated[int, Field(ge=1024, le=16 * 1024 * 1024)] = 64 * 1024
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+    zenoh: ZenohSettings = Field(default_factory=_default_zenoh)
+    http: InputHttp = Field(default_factory=InputHttp)
+    task: TaskSettings = Field(default_factory=TaskSettings)
