@@ -9,6 +9,8 @@ avatar killed at any moment restarts with everything it ever announced. Three ki
 - ``events``: the job's history, one row per change, with the sequence number it produced.
 - ``checkpoints``: the learning loop's serialised state after its last completed update, so a restarted
   avatar resumes instead of starting over.
+- ``artifacts``: larger per-job data the summary should not carry (learned policies, the deployed
+  trajectory), by name.
 
 Rejected messages that carry no usable job id are kept in ``rejections`` so bad input is never silent.
 
@@ -59,6 +61,13 @@ CREATE TABLE IF NOT EXISTS checkpoints (
     job_id  TEXT PRIMARY KEY,
     t       REAL NOT NULL,
     data    TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS artifacts (
+    job_id  TEXT NOT NULL,
+    name    TEXT NOT NULL,
+    t       REAL NOT NULL,
+    data    TEXT NOT NULL,
+    PRIMARY KEY (job_id, name)
 );
 CREATE TABLE IF NOT EXISTS rejections (
     id      INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -284,6 +293,23 @@ class JobStore:
     def clear_checkpoint(self, job_id: str) -> None:
         with self._tx() as db:
             db.execute("DELETE FROM checkpoints WHERE job_id = ?", (job_id,))
+
+    # ------------------------------------------------------------------ artifacts
+    def put_artifact(self, job_id: str, name: str, data: Mapping[str, Any]) -> None:
+        now = float(self._clock())
+        with self._tx() as db:
+            db.execute(
+                "INSERT INTO artifacts (job_id, name, t, data) VALUES (?, ?, ?, ?)"
+                " ON CONFLICT(job_id, name) DO UPDATE SET t = excluded.t, data = excluded.data",
+                (job_id, name, now, json.dumps(dict(data), allow_nan=False)),
+            )
+
+    def artifact(self, job_id: str, name: str) -> dict[str, Any] | None:
+        with self._lock:
+            row = self._db.execute(
+                "SELECT data FROM artifacts WHERE job_id = ? AND name = ?", (job_id, name)
+            ).fetchone()
+        return None if row is None else json.loads(row[0])
 
     # ------------------------------------------------------------------ rejections
     def record_rejection(self, job_id: str | None, reason: str, detail: str, size: int) -> None:

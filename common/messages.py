@@ -279,19 +279,23 @@ class TaskSettings(WireModel):
     ``learning_world``: roll-outs against the perceived object pose, against poses sampled from the
     perception uncertainty (robust grasp), or against the true pose (the paper's evaluation mode).
     Exploration levels are standard deviations in trajectory units: metres for position, radians for
-    orientation and, with ``goal_learning``, metres for the goal.
+    orientation and, with ``goal_learning``, metres for the goal. The defaults are the avatar's calibrated
+    ones (``avatar_station.grasp_task.GraspLearning``): goal exploration 4 cm exceeds the 3–5 cm
+    perception errors that break the DMP alone; 1 cm of shape exploration barely moves the end pose.
+    The first attempt learns in ``learning_world``; after a failed deployment the avatar re-plans in its
+    configured re-plan world (``true`` by default, the paper's stand-in for learning on the robot).
     """
 
     learner: Learner = "pi2"
     max_updates: Annotated[int, Field(ge=0, le=1000)] = 100
     rollouts_per_update: Annotated[int, Field(ge=2, le=64)] = 7
-    goal_learning: bool = False
-    exploration_position: Annotated[float, Field(ge=0.0, le=0.5)] = 0.02
-    exploration_orientation: Annotated[float, Field(ge=0.0, le=1.0)] = 0.1
-    exploration_goal: Annotated[float, Field(ge=0.0, le=0.5)] = 0.02
+    goal_learning: bool = True
+    exploration_position: Annotated[float, Field(ge=0.0, le=0.5)] = 0.01
+    exploration_orientation: Annotated[float, Field(ge=0.0, le=1.0)] = 0.01
+    exploration_goal: Annotated[float, Field(ge=0.0, le=0.5)] = 0.04
     learning_world: LearningWorld = "perceived"
     seed: Annotated[int, Field(ge=0, lt=2**63)] = 0
-    max_attempts: Annotated[int, Field(ge=1, le=100)] = 1
+    max_attempts: Annotated[int, Field(ge=1, le=100)] = 3
     """Deployments the avatar may try before reporting failure."""
 
 

@@ -1,0 +1,3 @@
+from avatar_station.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,141 @@
+"""The avatar's HTTP API: the truth about jobs at the remote site.
+
+Read-only routes are open (the API binds to loopback by default); routes that change state need the bearer
+token from the config. Routes are thin: they read the job store or ask the daemon through
+:class:`AvatarControl`, and never wait for a job to progress, so the server stays responsive while a job
+learns.
+
+- ``GET /health``: the daemon's state, the queue, the operator site's reachability (heartbeats).
+- ``GET /jobs``: every job in arrival order with its queue position.
+- ``GET /jobs/{id}``: one job: state, updates, costs, fingers, timings, attempts, error.
+- ``GET /jobs/{id}/events``: its history.
+- ``POST /jobs/{id}/cancel``: stop a job (token).
+- ``GET /metrics``: Prometheus text format.
+- ``GET /docs``: OpenAPI.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Protocol
+
+from fastapi import APIRouter, Depends, FastAPI, HTTPException, Response
+from pydantic import BaseModel, Field
+
+from avatar_station.store import JobRecord, JobStore
+from common.service import bearer_guard
+
+
+class AvatarControl(Protocol):
+    """What the API needs from the daemon besides the store."""
+
+    store: JobStore
+
+    def health(self) -> dict[str, Any]: ...
+
+    def cancel(self, job_id: str, reason: str) -> JobRecord | None: ...
+
+    def metrics(self) -> str: ...
+
+
+class JobView(BaseModel):
+    job_id: str
+    state: str
+    seq: int
+    arrival: int
+    queue_position: int | None = Field(None, description="0 = running, 1 = next, … (None once finished)")
+    received_at: float
+    updated_at: float
+    result_acknowledged: bool
+    summary: dict[str, Any]
+
+
+class EventView(BaseModel):
+    seq: int
+    t: float
+    state: str
+    kind: str
+    data: dict[str, Any]
+
+
+class Health(BaseModel):
+    status: str
+    site: str
+    uptime_s: float
+    queue: list[str]
+    running: str | None
+    peer: dict[str, Any]
+    farm: dict[str, Any]
+    link: dict[str, Any]
+
+
+class CancelRequest(BaseModel):
+    reason: str = Field("cancelled over HTTP", max_length=500)
+
+
+def _positions(store: JobStore) -> dict[str, int]:
+    return {rec.job_id: i for i, rec in enumerate(store.unfinished())}
+
+
+def _view(rec: JobRecord, positions: dict[str, int]) -> JobView:
+    return JobView(
+        job_id=rec.job_id,
+        state=rec.state,
+        seq=rec.seq,
+        arrival=rec.arrival,
+        queue_position=positions.get(rec.job_id),
+        received_at=rec.received_at,
+        updated_at=rec.updated_at,
+        result_acknowledged=rec.result_acked,
+        summary=rec.summary,
+    )
+
+
+def create_app(control: AvatarControl, token: str = "") -> FastAPI:
+    app = FastAPI(
+        title="mmt avatar station",
+        description="Job status at the remote site: decoding, simulation checks, learning, deployment.",
+        version="1",
+    )
+    guard = bearer_guard(token)
+    jobs = APIRouter(prefix="/jobs", tags=["jobs"])
+
+    @app.get("/health", response_model=Health, tags=["service"])
+    def health() -> dict[str, Any]:
+        return control.health()
+
+    @app.get("/metrics", tags=["service"], response_class=Response)
+    def metrics() -> Response:
+        return Response(control.metrics(), media_type="text/plain; version=0.0.4; charset=utf-8")
+
+    @jobs.get("", response_model=list[JobView])
+    def list_jobs(
+        state: str | None = None, limit: Annotated[int, Field(ge=1, le=10000)] = 1000
+    ) -> list[JobView]:
+        positions = _positions(control.store)
+        return [_view(r, positions) for r in control.store.jobs(state=state, limit=limit)]
+
+    @jobs.get("/{job_id}", response_model=JobView)
+    def get_job(job_id: str) -> JobView:
+        rec = control.store.get(job_id)
+        if rec is None:
+            raise HTTPException(404, f"no job {job_id}")
+        return _view(rec, _positions(control.store))
+
+    @jobs.get("/{job_id}/events", response_model=list[EventView])
+    def job_events(job_id: str) -> list[EventView]:
+        if control.store.get(job_id) is None:
+            raise HTTPException(404, f"no job {job_id}")
+        return [
+            EventView(seq=e.seq, t=e.t, state=e.state, kind=e.kind, data=e.data)
+            for e in control.store.events(job_id)
+        ]
+
+    @jobs.post("/{job_id}/cancel", response_model=JobView, dependencies=[Depends(guard)])
+    def cancel_job(job_id: str, body: CancelRequest | None = None) -> JobView:
+        rec = control.cancel(job_id, (body or CancelRequest()).reason)
+        if rec is None:
+            raise HTTPException(404, f"no job {job_id}")
+        return _view(rec, _positions(control.store))
+
+    app.include_router(jobs)
+    return app

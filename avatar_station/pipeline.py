@@ -1,0 +1,408 @@
+"""The pipeline of one job (DESIGN §2, steps 4–8): perceive, decode, check, learn, guard, deploy, re-plan.
+
+1. **Perceive**: the robot interface reports where the object is now (``planning``). The perceived pose
+   (and, in simulation, the true one) is stored before anything uses it, so a restarted avatar plans
+   against the same world.
+2. **Decode and check**: the DMP is rolled out from the hand's pose with its goal moved with the object
+   and simulated on the farm (``simulating``: update 0 of the learning loop).
+3. **Learn** if that fails (``learning``): the learning loop on the farm in the attempt's world; every
+   update is checkpointed and published.
+4. **Guard**: the trajectory to deploy must pass the safety envelope.
+5. **Deploy** (``deploying``) on the robot. A failed deployment is not the end: the next attempt learns in
+   the re-plan world (by default ``true``, the paper's stand-in for learning on the robot), starting from
+   the policy that failed, until the job's attempts run out.
+
+Every change is written to the job store and then announced through ``notify`` (the daemon publishes it
+on the downlink). A job left unfinished by a crash resumes from its last completed update: the loop's
+state is checkpointed after every update and restored bit for bit.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from avatar_station.config import FarmSettings, PipelineSettings, WorldSettings
+from avatar_station.farm import Evaluator, FarmConfig, open_evaluator
+from avatar_station.grasp_task import GraspLearning, GraspPlan, GraspSetup, PerceptionUncertainty, learn_grasp
+from avatar_station.learning import LearningLoop, UpdateReport
+from avatar_station.robot import RobotInterface
+from avatar_station.safety import check_deployment
+from avatar_station.store import TERMINAL_STATES, JobRecord, JobStore
+from common import codec
+from common.dmp import Dmp
+from common.messages import JobRequest, TaskSettings
+from common.sim import LIFT_SUCCESS
+
+log = logging.getLogger(__name__)
+
+
+class _Stop(Exception):
+    """Raised inside the learning callback to leave a job: cancelled, or the daemon is stopping."""
+
+    def __init__(self, reason: str, requeue: bool) -> None:
+        super().__init__(reason)
+        self.reason = reason
+        self.requeue = requeue
+
+
+def learning_for(task: TaskSettings, *, world: str, learn_goal: bool, max_updates: int) -> GraspLearning:
+    """The grasp learner's settings for a job's task settings (eNAC explores actions, not the goal)."""
+    return GraspLearning(
+        algorithm=task.learner,
+        world=world,  # type: ignore[arg-type]
+        max_updates=max_updates,
+        n_rollouts=task.rollouts_per_update,
+        learn_goal=learn_goal and task.learner != "enac",
+        goal_std=task.exploration_goal,
+        shape_std=task.exploration_position,
+        shape_angle_std=task.exploration_orientation,
+    )
+
+
+def _dmp_json(d: Dmp) -> dict[str, Any]:
+    """A DMP as JSON-ready data (``Dmp.from_arrays`` reads it back)."""
+    return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in d.to_arrays().items()}
+
+
+def _floats(a: Any) -> list[float]:
+    return [float(v) for v in np.asarray(a, dtype=float).ravel()]
+
+
+class Pipeline:
+    """Runs jobs one at a time on a farm it owns. :meth:`start` opens the farm, :meth:`close` closes it."""
+
+    def __init__(
+        self,
+        *,
+        store: JobStore,
+        robot: RobotInterface,
+        farm: FarmSettings,
+        world: WorldSettings,
+        settings: PipelineSettings,
+        notify: Callable[[JobRecord], None],
+        clock: Callable[[], float] = time.time,
+        evaluator: Evaluator | None = None,
+    ) -> None:
+        self.store = store
+        self.robot = robot
+        self.farm_settings = farm
+        self.world = world
+        self.settings = settings
+        self.notify = notify
+        self.clock = clock
+        self.evaluator = evaluator
+        self.running: str | None = None
+        self._stop: _Stop | None = None
+        self._lock = threading.Lock()
+        self._stats = {"jobs_run_total": 0, "updates_total": 0, "rollouts_total": 0, "deployments_total": 0}
+
+    def start(self) -> Pipeline:
+        if self.evaluator is None:
+            cfg = FarmConfig(
+                workers=self.farm_settings.workers, scene=self.world.scene, seed=self.farm_settings.seed
+            )
+            self.evaluator = open_evaluator(cfg)
+        return self
+
+    def close(self) -> None:
+        if self.evaluator is not None:
+            self.evaluator.close()
+
+    def farm_health(self) -> dict[str, Any]:
+        if self.evaluator is None:
+            return {}
+        try:
+            return self.evaluator.health().to_plain()
+        except Exception as exc:  # health must never break the API
+            return {"ok": False, "error": str(exc)}
+
+    def stats(self) -> dict[str, float]:
+        with self._lock:
+            return {k: float(v) for k, v in self._stats.items()}
+
+    def cancel_running(self, reason: str, *, requeue: bool = False) -> None:
+        """Stop the running job at its next update: ``cancelled``, or (``requeue``) left to resume."""
+        with self._lock:
+            if self.running is not None:
+                self._stop = _Stop(reason, requeue)
+
+    # ------------------------------------------------------------------ one job
+    def run(self, job_id: str) -> None:
+        rec = self.store.get(job_id)
+        if rec is None or rec.state in TERMINAL_STATES:
+            return
+        with self._lock:
+            self.running, self._stop = job_id, None
+            self._stats["jobs_run_total"] += 1
+        try:
+            self._run(rec)
+        except _Stop as stop:
+            if not stop.requeue:
+                self._change(job_id, state="cancelled", error=stop.reason)
+            else:
+                log.info("job %s interrupted (%s); it resumes at the next start", job_id, stop.reason)
+        except Exception as exc:
+            log.error("job %s failed with an internal error:\n%s", job_id, traceback.format_exc())
+            self._change(job_id, state="failed", error=f"internal error: {type(exc).__name__}: {exc}")
+        finally:
+            with self._lock:
+                self.running, self._stop = None, None
+
+    def _change(
+        self,
+        job_id: str,
+        *,
+        state: str | None = None,
+        kind: str = "state",
+        event: dict[str, Any] | None = None,
+        **summary: Any,
+    ) -> JobRecord:
+        rec = self.store.update(job_id, state=state, kind=kind, event=event, **summary)
+        self.notify(rec)
+        return rec
+
+    def _timings(self, rec: JobRecord, **marks: float) -> dict[str, float]:
+        return {**rec.summary.get("timings", {}), **marks}
+
+    def _run(self, rec: JobRecord) -> None:
+        job_id = rec.job_id
+        data = self.store.request(job_id)
+        assert data is not None, "an accepted job always has its request"
+        request = codec.decode(data, expect=JobRequest, max_size=max(len(data), 1))
+        received = request.dmp.to_dmp()
+        timing = request.grasp.to_sim()
+        rec = self._perceive(rec, request, received, timing)
+        s = rec.summary
+        setup = GraspSetup(
+            target=request.object_kind,
+            hand_start=np.asarray(s["hand_start"]),
+            demo_object_pose=np.asarray(request.object_pose),
+            perceived_pose=np.asarray(s["perceived_pose"]),
+            timing=timing,
+            true_pose=None if s.get("true_pose") is None else np.asarray(s["true_pose"]),
+            uncertainty=PerceptionUncertainty(position=self.world.uncertainty),
+        )
+        max_attempts = min(request.task.max_attempts, self.settings.max_attempts)
+        attempts: list[dict[str, Any]] = list(s.get("attempts", []))
+        while len(attempts) < max_attempts:
+            a = len(attempts)
+            plan = self._plan(rec, request, received, setup, a, attempts)
+            record: dict[str, Any] = {
+                "attempt": a,
+                "world": plan.world,
+                "updates": plan.updates,
+                "succeeded_in_simulation": plan.succeeded,
+                "best_cost": float(plan.result.history[-1].best_cost) if plan.result.history else None,
+                "goal": _floats(plan.policy_dmp.goal),
+            }
+            self.store.put_artifact(job_id, f"policy-{a}", _dmp_json(plan.policy_dmp))
+            timings = self._timings(self.store.get(job_id) or rec, plan_ready_at=self.clock())
+            if not plan.succeeded:
+                attempts.append(record)
+                self._finish(
+                    job_id,
+                    "failed",
+                    attempts,
+                    timings,
+                    error=f"no successful grasp in simulation within {plan.updates} updates "
+                    f"in the {plan.world} world",
+                )
+                return
+            report = check_deployment(plan.trajectory, plan.dmp.dt, timing)
+            record["safety"] = report.as_dict()
+            if not report.ok:
+                attempts.append(record)
+                self._finish(
+                    job_id,
+                    "failed",
+                    attempts,
+                    timings,
+                    error=f"the safety envelope rejected the trajectory: {report.reason}",
+                )
+                return
+            rec = self._change(job_id, state="deploying", attempts=[*attempts, record], timings=timings)
+            outcome = self.robot.execute(plan.trajectory, plan.dmp.dt, timing, request.object_kind)
+            with self._lock:
+                self._stats["deployments_total"] += 1
+            record["deployment"] = {
+                "success": outcome.success,
+                "fingers": outcome.fingers,
+                "lift": outcome.lift,
+                "max_table_force": outcome.max_table_force,
+            }
+            attempts.append(record)
+            timings = self._timings(rec, deployed_at=self.clock())
+            self.store.clear_checkpoint(job_id)
+            if outcome.success:
+                self._finish(
+                    job_id,
+                    "succeeded",
+                    attempts,
+                    timings,
+                    success=True,
+                    lifted=outcome.lift >= LIFT_SUCCESS,
+                    fingers=outcome.fingers,
+                    lift=outcome.lift,
+                )
+                return
+            log.info(
+                "job %s: deployment %d failed on the robot (%d fingers); re-planning",
+                job_id,
+                a + 1,
+                outcome.fingers,
+            )
+            rec = self._change(
+                job_id,
+                kind="deployment_failed",
+                attempts=attempts,
+                timings=timings,
+                fingers=outcome.fingers,
+                lift=outcome.lift,
+                event={"attempt": a, "fingers": outcome.fingers, "lift": outcome.lift},
+            )
+        self._finish(
+            job_id,
+            "failed",
+            attempts,
+            self._timings(rec),
+            error=f"the grasp failed on the robot in all {max_attempts} attempt(s)",
+        )
+
+    def _perceive(self, rec: JobRecord, request: JobRequest, received: Dmp, timing: Any) -> JobRecord:
+        if "perceived_pose" in rec.summary:
+            return rec
+        self.robot.begin_job(request.object_kind, request.object_pose)
+        perceived = self.robot.perceive(request.object_kind)
+        true = self.robot.true_pose(request.object_kind)
+        hand = self.robot.hand_pose()
+        start, goal = received.retarget(request.object_pose, perceived, start=hand)
+        decoded = replace(received, start=start, goal=goal)
+        _, reach = decoded.rollout()
+        dry_run = getattr(self.robot, "dry_run", None)
+        dmp_only = None
+        if callable(dry_run):
+            dmp_only = bool(dry_run(reach, decoded.dt, timing, request.object_kind).success)
+        now = self.clock()
+        return self._change(
+            rec.job_id,
+            state="planning",
+            perceived_pose=_floats(perceived),
+            true_pose=None if true is None else _floats(true),
+            hand_start=_floats(hand),
+            decoded_goal=_floats(goal),
+            dmp_only_success=dmp_only,
+            timings=self._timings(rec, planning_at=now),
+        )
+
+    def _plan(
+        self,
+        rec: JobRecord,
+        request: JobRequest,
+        received: Dmp,
+        setup: GraspSetup,
+        attempt: int,
+        attempts: list[dict[str, Any]],
+    ) -> GraspPlan:
+        job_id = rec.job_id
+        if attempt == 0:
+            world, base, plan_setup = request.task.learning_world, received, setup
+            learning = learning_for(
+                request.task,
+                world=world,
+                learn_goal=request.task.goal_learning,
+                max_updates=request.task.max_updates,
+            )
+        else:
+            world = self.settings.replan_world
+            last = self.store.artifact(job_id, f"policy-{attempt - 1}")
+            assert last is not None, "every finished attempt stores its policy"
+            base = replace(Dmp.from_arrays(last), start=setup.hand_start)
+            plan_setup = replace(setup, demo_object_pose=setup.perceived_pose)  # already decoded
+            learning = learning_for(
+                request.task,
+                world=world,
+                learn_goal=self.settings.replan_goal_learning,
+                max_updates=self.settings.replan_max_updates,
+            )
+        checkpoint = self.store.load_checkpoint(job_id)
+        state = checkpoint["loop"] if checkpoint and checkpoint.get("attempt") == attempt else None
+        progress = self._progress(job_id, attempt, world)
+        return learn_grasp(
+            base,
+            plan_setup,
+            self.evaluator,
+            learning,  # type: ignore[arg-type]
+            seed=request.task.seed + 1000 * attempt,
+            progress=progress,
+            state=state,
+        )
+
+    def _progress(
+        self, job_id: str, attempt: int, world: str
+    ) -> Callable[[UpdateReport, LearningLoop], None]:
+        def progress(report: UpdateReport, loop: LearningLoop) -> None:
+            self.store.save_checkpoint(job_id, {"attempt": attempt, "world": world, "loop": loop.state()})
+            rec = self.store.get(job_id)
+            assert rec is not None
+            s = rec.summary
+            simulated = len(report.rollout_costs) + 1
+            with self._lock:
+                self._stats["updates_total"] += 1 if report.update > 0 else 0
+                self._stats["rollouts_total"] += simulated
+            best = float(report.best_cost)
+            costs = [*s.get("costs", []), float(report.mean_cost)]
+            self._change(
+                job_id,
+                state="simulating" if report.update == 0 else "learning",
+                kind="update",
+                event={
+                    "attempt": attempt,
+                    "world": world,
+                    "update": report.update,
+                    "rollout_costs": [float(c) for c in report.rollout_costs],
+                    "best_cost": best,
+                    "mean_cost": float(report.mean_cost),
+                    "fingers": report.fingers,
+                    "success": bool(report.success),
+                    "gamma": float(report.gamma),
+                    "wall_time": float(report.wall_time),
+                },
+                updates=int(s.get("updates", 0)) + (1 if report.update > 0 else 0),
+                rollouts=int(s.get("rollouts", 0)) + simulated,
+                best_cost=min(best, s.get("best_cost", best)),
+                final_cost=float(report.mean_cost),
+                fingers=None if report.fingers is None else int(report.fingers),
+                costs=costs,
+                attempt=attempt,
+            )
+            with self._lock:
+                stop = self._stop
+            if stop is not None:
+                raise stop
+
+        return progress
+
+    def _finish(
+        self,
+        job_id: str,
+        state: str,
+        attempts: list[dict[str, Any]],
+        timings: dict[str, float],
+        **summary: Any,
+    ) -> None:
+        self.store.clear_checkpoint(job_id)
+        self._change(
+            job_id,
+            state=state,
+            attempts=attempts,
+            timings={**timings, "finished_at": self.clock()},
+            **summary,
+        )

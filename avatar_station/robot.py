@@ -1,0 +1,156 @@
+"""The robot interface the avatar pipeline talks to, and the simulated remote world behind it.
+
+:class:`RobotInterface` is what a hardware driver would implement: where the hand is, where the vision
+system sees the objects, and executing a checked trajectory. :class:`SimulatedRobot` stands in for the
+robot and its world here (DESIGN §2, §7):
+
+- the **true** object poses are the scene's defaults, except that a job's target object moves by the
+  configured ``shift`` (and ``shift_yaw``) between the demonstration and the job's arrival — the object
+  "moved during the delay";
+- **perception** reports the true pose plus a fixed horizontal error of ``perception_error`` metres in a
+  direction drawn once from ``perception_seed`` (the paper's uncertainty magnitude), plus optional fresh
+  noise at every look;
+- **execution** simulates the deployed trajectory in the true world and reports the grasp outcome.
+
+Being a simulation it can also say what would have happened (:meth:`SimulatedRobot.dry_run`) and expose the
+true pose for the ``true`` learning world (the paper's evaluation mode); a hardware driver returns
+``None`` for both.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from avatar_station.config import WorldSettings
+from common.scene import DEFAULT_HAND_POSE, OBJECTS, resolve_object
+from common.sim import GraspResult, GraspSimulator, GraspTiming
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Deployment:
+    """What the robot did with a trajectory."""
+
+    success: bool
+    fingers: int
+    lift: float
+    max_table_force: float
+    detail: dict[str, object]
+
+    @classmethod
+    def from_result(cls, result: GraspResult) -> Deployment:
+        row = result.row(0)
+        return cls(
+            success=bool(row["success"]),
+            fingers=int(row["fingers"]),  # type: ignore[call-overload]
+            lift=float(row["lift"]),  # type: ignore[arg-type]
+            max_table_force=float(row["max_table_force"]),  # type: ignore[arg-type]
+            detail=row,
+        )
+
+
+class RobotInterface(Protocol):
+    """The remote robot as the pipeline sees it."""
+
+    def hand_pose(self) -> Array:
+        """The tool point's pose now (where a decoded trajectory starts)."""
+        ...
+
+    def begin_job(self, target: str, demo_pose: ArrayLike) -> None:
+        """A job for ``target`` arrived (a simulated world may move the object here)."""
+        ...
+
+    def perceive(self, target: str) -> Array:
+        """The object's pose as the vision system reports it now."""
+        ...
+
+    def world_state(self) -> dict[str, Array]:
+        """Every known object's perceived pose (for the WorldState on the downlink)."""
+        ...
+
+    def execute(self, reach: Array, dt: float, timing: GraspTiming, target: str) -> Deployment:
+        """Run a checked reach trajectory ``(N, 6)`` and the grasp; report what happened."""
+        ...
+
+    def true_pose(self, target: str) -> Array | None:
+        """The object's true pose if this interface knows it (a simulation), else ``None``."""
+        ...
+
+    def close(self) -> None: ...
+
+
+class SimulatedRobot:
+    """The simulated remote world (see the module docstring). Thread-safe."""
+
+    def __init__(self, settings: WorldSettings) -> None:
+        self.settings = settings
+        self._lock = threading.Lock()
+        self._true = {name: spec.default_pose.copy() for name, spec in OBJECTS.items()}
+        angle = float(np.random.default_rng(settings.perception_seed).uniform(0.0, 2.0 * math.pi))
+        self.error_direction = angle
+        self._error = settings.perception_error * np.array([math.cos(angle), math.sin(angle)])
+        self._noise_rng = np.random.default_rng([settings.perception_seed, 1])
+        self._sims: dict[str, GraspSimulator] = {}
+
+    # ------------------------------------------------------------------ the world
+    def hand_pose(self) -> Array:
+        return DEFAULT_HAND_POSE.copy()
+
+    def begin_job(self, target: str, demo_pose: ArrayLike) -> None:
+        name = resolve_object(target)
+        shift = np.asarray(self.settings.shift, dtype=float)
+        if not np.any(shift) and self.settings.shift_yaw == 0.0:
+            return
+        pose = np.asarray(demo_pose, dtype=float).copy()
+        pose[:2] += shift
+        pose[2] = OBJECTS[name].rest_height
+        pose[5] += self.settings.shift_yaw
+        with self._lock:
+            self._true[name] = pose
+
+    def true_pose(self, target: str) -> Array:
+        with self._lock:
+            return self._true[resolve_object(target)].copy()
+
+    def perceive(self, target: str) -> Array:
+        pose = self.true_pose(target)
+        pose[:2] += self._error
+        if self.settings.perception_noise > 0:
+            with self._lock:
+                pose[:2] += self._noise_rng.normal(0.0, self.settings.perception_noise, 2)
+        return pose
+
+    def world_state(self) -> dict[str, Array]:
+        return {name: self.perceive(name) for name in OBJECTS}
+
+    # ------------------------------------------------------------------ acting
+    def execute(self, reach: Array, dt: float, timing: GraspTiming, target: str) -> Deployment:
+        return self.dry_run(reach, dt, timing, target)
+
+    def dry_run(self, reach: Array, dt: float, timing: GraspTiming, target: str) -> Deployment:
+        """What executing ``reach`` would do in the true world (the simulation can tell)."""
+        name = resolve_object(target)
+        sim = self._simulator(name)
+        result = sim.run(np.asarray(reach, dtype=float)[None], dt, timing, self.true_pose(name)[None])
+        return Deployment.from_result(result)
+
+    def _simulator(self, name: str) -> GraspSimulator:
+        with self._lock:
+            sim = self._sims.get(name)
+            if sim is None:
+                sim = GraspSimulator.build(name, 1)
+                self._sims[name] = sim
+            return sim
+
+    def close(self) -> None:
+        with self._lock:
+            for sim in self._sims.values():
+                sim.close()
+            self._sims.clear()

@@ -1,0 +1,3 @@
+from input_station.cli import main
+
+raise SystemExit(main())
