@@ -1,0 +1,437 @@
+"""Learning a grasp on the robot farm: the grasp task, its learning worlds, and the entry the pipeline calls.
+
+The task (:class:`GraspTask`) implements the learning loop's ``Task`` protocol on top of an
+:class:`~avatar_station.farm.Evaluator`: a batch of reach trajectories on the DMP's grid is simulated with
+the grasp after it, and scored with ``common.cost``::
+
+    q_t = w_a ‖ẍ_t‖² dt                  state cost per DMP step (the learners add ½ θᵀRθ dt themselves)
+    φ   = Φ + P_table,  Φ = 1 − N_fingers / 5,  P_table = w_F min(F_max / F_limit, 2)²
+
+Success is the simulator's: lifted, held by the thumb and a finger, and no hand–table force above the
+limit (physically valid grasps only). The learned goal is bounded (:func:`grasp_goal_bounds`).
+
+Learning worlds (DESIGN §2 step 6), where the object stands in each roll-out (:class:`LearningWorld`):
+
+- ``perceived``: at the pose the avatar perceives now;
+- ``randomized``: drawn per roll-out from the perception uncertainty around the perceived pose,
+  deterministically from the roll-out's seed (learning a grasp robust to the uncertainty);
+- ``true``: at its true pose (the paper's evaluation mode, standing in for learning on the robot).
+
+:func:`learn_grasp` is what the avatar pipeline and the experiments call: the received DMP decoded for the
+perceived object and the hand's start (goal transform), then the learning loop on the farm until the
+noise-free policy succeeds in the chosen world. Update 0 is the DMP alone, so a grasp that needs no
+learning costs one batch. The loop is resumable: pass back a checkpointed ``loop.state()``.
+
+Defaults (:class:`GraspLearning`), chosen on the floating-hand box scene (see its docstring for why).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from avatar_station.farm.base import Evaluator
+from avatar_station.learning import (
+    ExplorationSettings,
+    GoalBounds,
+    LearningLoop,
+    LoopResult,
+    LoopSettings,
+    Pi2Settings,
+    PibbSettings,
+    Policy,
+    TaskResult,
+    UpdateReport,
+)
+from avatar_station.learning.loop import Algorithm, LearnerSettings
+from avatar_station.safety import SafetyLimits
+from common.cost import CostTerms, CostWeights, rollout_cost
+from common.dmp import Dmp
+from common.scene import OBJECTS, resolve_object
+from common.sim import GraspResult, GraspTiming
+
+Array = NDArray[np.float64]
+World = Literal["perceived", "randomized", "true"]
+WORLDS: tuple[str, ...] = ("perceived", "randomized", "true")
+TILT_BOUND = 0.15  # rad: roll and pitch of the learned goal stay this close to the decoded top grasp
+MIN_XY_BOUND = 0.02  # m: the learned goal may always move this far in x and y
+MIN_YAW_BOUND = 0.15  # rad: … and turn this far in yaw
+
+
+# ---------------------------------------------------------------------------------------------- worlds
+@dataclass(frozen=True)
+class PerceptionUncertainty:
+    """How uncertain the perceived object pose is: standard deviations of its horizontal position
+    (metres, per axis) and of its yaw (radians)."""
+
+    position: float = 0.0
+    yaw: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("position", "yaw"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"uncertainty {name} must be a non-negative finite number, got {value!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class LearningWorld:
+    """Where the target object stands in the roll-outs of one learning world (module docstring)."""
+
+    kind: World
+    perceived: Array
+    true: Array | None = None
+    uncertainty: PerceptionUncertainty = field(default_factory=PerceptionUncertainty)
+
+    def __post_init__(self) -> None:
+        if self.kind not in WORLDS:
+            raise ValueError(f"learning world must be one of {WORLDS}, got {self.kind!r}")
+        object.__setattr__(self, "perceived", _pose("perceived pose", self.perceived))
+        if self.true is not None:
+            object.__setattr__(self, "true", _pose("true pose", self.true))
+        elif self.kind == "true":
+            raise ValueError("the 'true' learning world needs the object's true pose")
+
+    def object_poses(self, seeds: ArrayLike) -> Array:
+        """The object's pose ``(B, 6)`` for roll-outs with ``seeds`` ``(B,)``."""
+        s = np.asarray(seeds)
+        if s.ndim != 1 or not np.issubdtype(s.dtype, np.integer):
+            raise ValueError(f"seeds must be a 1-D integer array, got {s.dtype} {s.shape}")
+        if self.kind == "true":
+            assert self.true is not None
+            return np.repeat(self.true[None], s.shape[0], axis=0)
+        poses = np.repeat(self.perceived[None], s.shape[0], axis=0)
+        if self.kind == "randomized":
+            u = self.uncertainty
+            for row, seed in zip(poses, s, strict=True):
+                noise = np.random.default_rng(int(seed)).standard_normal(3)
+                row[:2] += u.position * noise[:2]
+                row[5] += u.yaw * noise[2]
+        return poses
+
+
+def grasp_goal_bounds(
+    target: str,
+    goal: ArrayLike,
+    object_pose: ArrayLike,
+    uncertainty: PerceptionUncertainty | None = None,
+    *,
+    sigmas: float = 3.0,
+) -> GoalBounds:
+    """Limits of a learned grasp goal around the decoded ``goal`` (physically valid grasps only).
+
+    x and y within ``sigmas`` standard deviations of the position uncertainty (at least
+    ``MIN_XY_BOUND``); z within half the object's height of the decoded (demonstrated) grasp height, and
+    never lower than the safety envelope's table clearance above the table the object stands on; yaw
+    within ``sigmas`` yaw deviations (at least ``MIN_YAW_BOUND``); roll and pitch within ``TILT_BOUND``.
+    """
+    spec = OBJECTS[resolve_object(target)]
+    g = _pose("goal", goal)
+    obj = _pose("object pose", object_pose)
+    u = uncertainty or PerceptionUncertainty()
+    if not (math.isfinite(sigmas) and sigmas > 0):
+        raise ValueError(f"sigmas must be positive, got {sigmas!r}")
+    xy = max(sigmas * u.position, MIN_XY_BOUND)
+    yaw = max(sigmas * u.yaw, MIN_YAW_BOUND)
+    table = obj[2] - spec.rest_height
+    floor = table + SafetyLimits().min_height
+    z_low = max(g[2] - spec.half_height, floor)
+    z_high = max(g[2] + spec.half_height, z_low)
+    lower = np.array([g[0] - xy, g[1] - xy, z_low, g[3] - TILT_BOUND, g[4] - TILT_BOUND, g[5] - yaw])
+    upper = np.array([g[0] + xy, g[1] + xy, z_high, g[3] + TILT_BOUND, g[4] + TILT_BOUND, g[5] + yaw])
+    return GoalBounds(lower, upper)
+
+
+# ---------------------------------------------------------------------------------------------- the task
+class GraspTask:
+    """The grasp as a learning ``Task``: trajectories → farm roll-outs → state and terminal costs.
+
+    ``evaluator`` runs the roll-outs, ``target`` names the object, ``timing`` the grasp after the reach,
+    ``world`` places the object per roll-out, ``bounds`` limits the learned goal (``None``: unbounded),
+    ``cost`` weighs acceleration and table force (its control weight is ignored: the learners add it).
+    """
+
+    def __init__(
+        self,
+        evaluator: Evaluator,
+        target: str,
+        timing: GraspTiming,
+        world: LearningWorld,
+        *,
+        bounds: GoalBounds | None = None,
+        cost: CostWeights | None = None,
+    ) -> None:
+        if not isinstance(timing, GraspTiming):
+            raise ValueError(f"timing must be a GraspTiming, got {type(timing).__name__}")
+        self.evaluator = evaluator
+        self.target = resolve_object(target)
+        self.timing = timing
+        self.world = world
+        self.bounds = bounds
+        self.cost = cost or CostWeights()
+
+    def goal_bounds(self) -> GoalBounds | None:
+        return self.bounds
+
+    def evaluate(self, times: Array, trajectories: Array, seeds: NDArray[np.int64]) -> TaskResult:
+        """Simulate and score ``trajectories`` ``(B, N, 6)`` on the grid ``times`` ``(N,)``."""
+        result, terms = self.simulate(times, trajectories, seeds)
+        metrics = {
+            "fingers": result.fingers.astype(float),
+            "fingers_end": result.fingers_end.astype(float),
+            "lift": result.lift,
+            "displacement": result.displacement,
+            "max_table_force": result.max_table_force,
+            "max_object_force": result.max_object_force,
+            "table_penalty": terms.table,
+            "accel": terms.accel,
+        }
+        return TaskResult(terms.accel_steps, terms.terminal, result.success.copy(), metrics)
+
+    def simulate(
+        self, times: ArrayLike, trajectories: ArrayLike, seeds: ArrayLike
+    ) -> tuple[GraspResult, CostTerms]:
+        """The raw outcome and the cost terms of a batch (what :meth:`evaluate` reduces)."""
+        t = np.asarray(times, dtype=float)
+        traj = np.asarray(trajectories, dtype=float)
+        s = np.asarray(seeds)
+        if t.ndim != 1 or t.shape[0] < 2 or not np.all(np.isfinite(t)):
+            raise ValueError(f"times must be a finite 1-D grid of at least 2 steps, got shape {t.shape}")
+        if traj.ndim != 3 or traj.shape[1:] != (t.shape[0], 6):
+            raise ValueError(
+                f"trajectories must have shape (B, {t.shape[0]}, 6) on the grid, got {traj.shape}"
+            )
+        if s.shape != (traj.shape[0],):
+            raise ValueError(f"seeds must have shape ({traj.shape[0]},), one per roll-out, got {s.shape}")
+        dt = float(t[-1] - t[0]) / (t.shape[0] - 1)
+        if not (dt > 0 and np.allclose(np.diff(t), dt, rtol=1e-6, atol=1e-12)):
+            raise ValueError("times must be a uniform, increasing grid")
+        objects = self.world.object_poses(s)
+        result = self.evaluator.evaluate(self.target, traj, dt, self.timing, objects)
+        if len(result) != traj.shape[0]:
+            raise RuntimeError(f"the evaluator returned {len(result)} results for {traj.shape[0]} roll-outs")
+        terms = rollout_cost(traj, dt, result.fingers, result.max_table_force, cost=self.cost)
+        return result, terms
+
+
+# ---------------------------------------------------------------------------------------------- learning
+@dataclass(frozen=True)
+class GraspLearning:
+    """How to learn a grasp (exploration levels in metres and radians at the first update).
+
+    Defaults, measured on the floating-hand box scene (see the module and test docs):
+
+    - ``pi2`` with goal learning, 7 roll-outs + 2 reused, at most 100 updates (the paper's loop);
+    - goal exploration 4 cm in x and y (the paper's 0.04 read as metres): it exceeds the 3–5 cm
+      perception errors that break the DMP alone, so the first roll-outs already find contact; 1 cm in z
+      (the height band is 7 cm at most and the table is below); no yaw unless the yaw is uncertain;
+    - shape exploration 1 cm / 0.01 rad peak deviation: it barely moves the end pose (the forcing term
+      fades with the phase) and more makes the acceleration term rival a finger;
+    - ``control_cost`` r = 3e-9: with the box DMP's weights (‖θ‖² ≈ 3.3·10⁶) the control term is ≈ 0.01
+      and differs between roll-outs by ≈ 10⁻⁴, under the acceleration term (≈ 0.01 ± 0.003) and far under
+      one finger of Φ (0.2): it breaks ties and never hides Φ;
+    - ``world`` ``randomized``: the only honest choice on a real robot; experiments pick ``true``.
+    """
+
+    algorithm: Algorithm = "pi2"
+    world: World = "randomized"
+    max_updates: int = 100
+    n_rollouts: int = 7
+    n_reuse: int = 2
+    learn_goal: bool = True
+    goal_std: float = 0.04
+    goal_z_std: float = 0.01
+    goal_yaw_std: float = 0.0
+    shape_std: float = 0.01
+    shape_angle_std: float = 0.01
+    action_std: float = 0.005
+    action_angle_std: float = 0.02
+    control_cost: float = 3e-9
+    h: float = 10.0
+    bound_sigmas: float = 3.0
+    learner: LearnerSettings | None = None
+
+    def __post_init__(self) -> None:
+        if self.world not in WORLDS:
+            raise ValueError(f"world must be one of {WORLDS}, got {self.world!r}")
+        for name in (
+            "goal_std",
+            "goal_z_std",
+            "goal_yaw_std",
+            "shape_std",
+            "shape_angle_std",
+            "action_std",
+            "action_angle_std",
+        ):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"GraspLearning.{name} must be a non-negative finite number, got {value!r}")
+        self.loop_settings()  # validates the rest (algorithm, counts, eNAC without goal learning)
+
+    def loop_settings(self) -> LoopSettings:
+        """The learning loop's settings for these choices."""
+        learner = self.learner
+        if learner is None and self.algorithm == "pi2":
+            learner = Pi2Settings(h=self.h)
+        elif learner is None and self.algorithm == "pibb":
+            learner = PibbSettings(h=self.h)
+        p, a = self.shape_std, self.shape_angle_std
+        exploration = ExplorationSettings(
+            shape_std=(p, p, p, a, a, a),
+            learn_goal=self.learn_goal,
+            goal_std=(self.goal_std, self.goal_std, self.goal_z_std, 0.0, 0.0, self.goal_yaw_std),
+            action_std=(self.action_std,) * 3 + (self.action_angle_std,) * 3,
+        )
+        return LoopSettings(
+            algorithm=self.algorithm,
+            learner=learner,
+            exploration=exploration,
+            control_cost=self.control_cost,
+            n_rollouts=self.n_rollouts,
+            n_reuse=self.n_reuse,
+            max_updates=self.max_updates,
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class GraspSetup:
+    """What the avatar knows when it plans: the object (name or kind), where the hand is now, where the
+    object stood at demo time, where it is perceived now (and truly is, for the ``true`` world), how
+    uncertain the perception is, and the grasp timing that came with the demonstration."""
+
+    target: str
+    hand_start: Array
+    demo_object_pose: Array
+    perceived_pose: Array
+    timing: GraspTiming
+    true_pose: Array | None = None
+    uncertainty: PerceptionUncertainty = field(default_factory=PerceptionUncertainty)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "target", resolve_object(self.target))
+        for name in ("hand_start", "demo_object_pose", "perceived_pose"):
+            object.__setattr__(self, name, _pose(name, getattr(self, name)))
+        if self.true_pose is not None:
+            object.__setattr__(self, "true_pose", _pose("true_pose", self.true_pose))
+        if not isinstance(self.timing, GraspTiming):
+            raise ValueError(f"timing must be a GraspTiming, got {type(self.timing).__name__}")
+        if not isinstance(self.uncertainty, PerceptionUncertainty):
+            raise ValueError(f"uncertainty must be a PerceptionUncertainty, got {self.uncertainty!r}")
+
+    def world(self, kind: World) -> LearningWorld:
+        return LearningWorld(kind, self.perceived_pose, self.true_pose, self.uncertainty)
+
+
+Progress = Callable[[UpdateReport, LearningLoop], None]
+
+
+@dataclass(frozen=True, eq=False)
+class GraspProblem:
+    """A decoded grasp ready to learn: the DMP (start at the hand, goal moved with the perceived object),
+    the task on the farm, the loop settings and the goal bounds."""
+
+    dmp: Dmp
+    task: GraspTask
+    settings: LoopSettings
+    bounds: GoalBounds
+
+    def loop(
+        self, seed: int = 0, progress: Progress | None = None, state: Mapping[str, Any] | None = None
+    ) -> LearningLoop:
+        """A fresh learning loop (``seed``), or one continuing from a checkpointed ``state``.
+
+        ``progress(report, loop)`` runs after every committed update; ``loop.state()`` may be saved there.
+        """
+        if state is None:
+            loop = LearningLoop(self.dmp, self.task, self.settings, seed=seed)
+        else:
+            loop = LearningLoop.restore(self.dmp, self.task, self.settings, state)
+        if progress is not None:
+            loop.callback = lambda report: progress(report, loop)
+        return loop
+
+    def trajectory(self, policy: Policy) -> Array:
+        """The reach ``(N, 6)`` of ``policy`` from the decoded start."""
+        return self.dmp.rollout_batch(policy.weights[None], policy.goal[None])[0]
+
+
+@dataclass(frozen=True, eq=False)
+class GraspPlan:
+    """The outcome of :func:`learn_grasp`: the decoded DMP, the loop's result, the DMP with the final
+    policy (what to deploy or send on), its reach ``trajectory`` ``(N, 6)`` at ``dmp.dt``, and the world
+    it was learned in. ``succeeded``: the final policy grasped in that world."""
+
+    dmp: Dmp
+    result: LoopResult
+    policy_dmp: Dmp
+    trajectory: Array
+    world: World
+    bounds: GoalBounds
+
+    @property
+    def succeeded(self) -> bool:
+        return self.result.succeeded
+
+    @property
+    def updates(self) -> int:
+        """Learner updates it took (0: the DMP alone grasped)."""
+        return self.result.updates
+
+
+def decode(dmp: Dmp, setup: GraspSetup) -> Dmp:
+    """The received DMP with its start at the hand and its goal moved with the object (demo → perceived)."""
+    start, goal = dmp.retarget(setup.demo_object_pose, setup.perceived_pose, start=setup.hand_start)
+    return replace(dmp, start=start, goal=goal)
+
+
+def grasp_problem(
+    dmp: Dmp, setup: GraspSetup, evaluator: Evaluator, learning: GraspLearning | None = None
+) -> GraspProblem:
+    """Decode ``dmp`` for ``setup`` and build the task and loop settings of ``learning``."""
+    learning = learning or GraspLearning()
+    decoded = decode(dmp, setup)
+    bounds = grasp_goal_bounds(
+        setup.target, decoded.goal, setup.perceived_pose, setup.uncertainty, sigmas=learning.bound_sigmas
+    )
+    task = GraspTask(evaluator, setup.target, setup.timing, setup.world(learning.world), bounds=bounds)
+    return GraspProblem(decoded, task, learning.loop_settings(), bounds)
+
+
+def learn_grasp(
+    dmp: Dmp,
+    setup: GraspSetup,
+    evaluator: Evaluator,
+    learning: GraspLearning | None = None,
+    *,
+    seed: int = 0,
+    progress: Progress | None = None,
+    state: Mapping[str, Any] | None = None,
+) -> GraspPlan:
+    """Decode ``dmp`` for ``setup`` and learn on ``evaluator`` until the grasp succeeds in
+    ``learning.world`` or the updates run out; resume from ``state`` (a checkpointed ``loop.state()``)."""
+    learning = learning or GraspLearning()
+    problem = grasp_problem(dmp, setup, evaluator, learning)
+    result = problem.loop(seed, progress, state).run()
+    policy_dmp = replace(problem.dmp, weights=result.policy.weights.copy(), goal=result.policy.goal.copy())
+    return GraspPlan(
+        problem.dmp,
+        result,
+        policy_dmp,
+        problem.trajectory(result.policy),
+        learning.world,
+        problem.bounds,
+    )
+
+
+def _pose(name: str, pose: ArrayLike) -> Array:
+    a = np.array(pose, dtype=float)
+    if a.shape != (6,):
+        raise ValueError(f"{name} must be a 6-D pose (x, y, z, roll, pitch, yaw), got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} contains NaN or infinite values")
+    return a
