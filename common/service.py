@@ -8,6 +8,7 @@ main thread keeps the signal handlers and the work never waits on a request.
 
 from __future__ import annotations
 
+import argparse
 import hmac
 import ipaddress
 import logging
@@ -16,14 +17,18 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
-from typing import Annotated, Any
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Annotated, Any, Protocol, TypeVar
 
 import uvicorn
 from fastapi import Header, HTTPException
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from common.settings import SettingsError, load_toml
+
 log = logging.getLogger(__name__)
+C = TypeVar("C", bound=BaseModel)
 
 
 def is_loopback(host: str) -> bool:
@@ -138,3 +143,44 @@ class HttpServer:
         self._server.should_exit = True
         if self._thread.is_alive():
             self._thread.join(timeout)
+
+
+class Daemon(Protocol):
+    def start(self) -> object: ...
+
+    def close(self) -> None: ...
+
+
+def run_daemon(
+    argv: Sequence[str] | None,
+    *,
+    prog: str,
+    description: str,
+    config_model: type[C],
+    make: Callable[[C], Daemon],
+) -> int:
+    """The whole life of a station daemon: ``--config F`` (TOML, validated: exit 2 naming the field),
+    logging, signal handlers, start (exit 1 if it cannot), run until the first SIGINT/SIGTERM, close."""
+    parser = argparse.ArgumentParser(prog=prog, description=description)
+    parser.add_argument("--config", type=Path, help="settings (TOML); defaults for everything not given")
+    args = parser.parse_args(argv)
+    try:
+        config = load_toml(config_model, args.config) if args.config else config_model()
+    except SettingsError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 2
+    configure_logging(str(getattr(config, "log_level", "INFO")))
+    stop = threading.Event()
+    install_signal_handlers(stop)
+    daemon = make(config)
+    try:
+        daemon.start()
+    except Exception as exc:
+        log.error("%s could not start: %s", prog, exc)
+        daemon.close()
+        return 1
+    try:
+        stop.wait()
+    finally:
+        daemon.close()
+    return 0

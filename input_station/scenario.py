@@ -1,0 +1,575 @@
+"""``mmt-scenario``: run one demonstration end to end through a named delay scenario.
+
+    mmt-scenario list
+    mmt-scenario run NAME [--object box|cylinder|cube] [--shift DX DY] [--uncertainty M]
+                          [--learner pi2|pibb|power|enac] [--seed N] [--report FILE] [--workers N]
+                          [--attach --input-url URL --avatar-url URL --token T] [--keep DIR]
+
+``run`` starts the three daemons (avatar station, input station, netem relay) as subprocesses on free
+loopback ports with generated configs, waits until heartbeats cross the link both ways, submits a scripted
+demonstration of the object to the input station, follows the job in the input station's delayed view
+(a progress line while it learns), checks it over the avatar's HTTP endpoint, stops the daemons with
+SIGTERM, prints a summary and writes a JSON report. With ``--attach`` it uses daemons already running.
+
+What the run sets up: the operator demonstrates against the object where the local model shows it; during
+the delay the object moves by ``--shift`` (metres) and the avatar perceives it ``--uncertainty`` metres off
+in a horizontal direction drawn from ``--seed``. On the floating hand the goal transform absorbs any shift,
+so only the perception error makes learning necessary (DESIGN §7).
+
+The report's ``timeline`` is seconds from the moment the demonstration is submitted (all daemons run on
+this machine's clock): ``demo_sent`` (the input station sent it), ``received_at_avatar``, ``plan_ready``,
+``deployed``, ``result_at_input``. ``one_way_delay_s`` is the mean uplink delay the relay measured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import secrets
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.error
+import urllib.request
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+from common.zenoh_config import free_loopback_endpoint
+from netem.scenario import load_scenario, scenario_names
+
+DEFAULT_TIMEOUT = 600.0
+
+
+class ScenarioError(RuntimeError):
+    """The run could not be carried out (a daemon did not start, the link never came up, a timeout)."""
+
+
+# ---------------------------------------------------------------------------------------------- HTTP
+def http_json(method: str, url: str, body: Any = None, *, token: str = "", timeout: float = 10.0) -> Any:
+    data = None if body is None else json.dumps(body).encode()
+    req = urllib.request.Request(url, data=data, method=method)
+    req.add_header("Accept", "application/json")
+    if data is not None:
+        req.add_header("Content-Type", "application/json")
+    if token:
+        req.add_header("Authorization", f"Bearer {token}")
+    with urllib.request.urlopen(req, timeout=timeout) as resp:
+        return json.loads(resp.read().decode() or "null")
+
+
+def _free_port() -> int:
+    return int(free_loopback_endpoint().rsplit(":", 1)[1])
+
+
+# ---------------------------------------------------------------------------------------------- configs
+@dataclass
+class RunOptions:
+    scenario: str
+    object: str = "box"
+    shift: tuple[float, float] = (0.0, 0.0)
+    uncertainty: float = 0.0
+    learner: str = "pi2"
+    seed: int = 0
+    workers: int = 2
+    report: Path | None = None
+    timeout: float = DEFAULT_TIMEOUT
+    keep: Path | None = None
+    attach: bool = False
+    input_url: str = "http://127.0.0.1:8460"
+    avatar_url: str = "http://127.0.0.1:8470"
+    token: str = ""
+    quiet: bool = False
+    avatar_extra: dict[str, Any] = field(default_factory=dict)
+    relay_extra: dict[str, Any] = field(default_factory=dict)
+
+
+def _toml(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, str | Path):
+        return json.dumps(str(value))
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml(v) for v in value) + "]"
+    raise TypeError(f"cannot write {value!r} as TOML")
+
+
+def dump_toml(data: dict[str, Any]) -> str:
+    """Enough TOML for our generated configs: scalars and arrays at the top, then one level of tables."""
+    lines = [f"{k} = {_toml(v)}" for k, v in data.items() if not isinstance(v, dict)]
+    for name, table in data.items():
+        if isinstance(table, dict):
+            lines.append(f"\n[{name}]")
+            for k, v in table.items():
+                if isinstance(v, dict):
+                    raise TypeError("nested tables are not needed here")
+                lines.append(f"{k} = {_toml(v)}")
+    return "\n".join(lines) + "\n"
+
+
+@dataclass
+class Layout:
+    """Ports, files and tokens of one run."""
+
+    workdir: Path
+    input_endpoint: str
+    avatar_endpoint: str
+    input_port: int
+    avatar_port: int
+    token: str
+    expected_delay: float
+
+    @property
+    def input_url(self) -> str:
+        return f"http://127.0.0.1:{self.input_port}"
+
+    @property
+    def avatar_url(self) -> str:
+        return f"http://127.0.0.1:{self.avatar_port}"
+
+
+def make_layout(workdir: Path, expected_delay: float) -> Layout:
+    return Layout(
+        workdir=workdir,
+        input_endpoint=free_loopback_endpoint(),
+        avatar_endpoint=free_loopback_endpoint(),
+        input_port=_free_port(),
+        avatar_port=_free_port(),
+        token=secrets.token_urlsafe(24),
+        expected_delay=expected_delay,
+    )
+
+
+def write_configs(layout: Layout, opts: RunOptions) -> dict[str, Path]:
+    w = layout.workdir
+    avatar: dict[str, Any] = {
+        "store": w / "avatar.sqlite",
+        "expected_delay": layout.expected_delay,
+        "zenoh": {"listen": [layout.avatar_endpoint]},
+        "http": {"port": layout.avatar_port, "token": layout.token},
+        "farm": {"workers": opts.workers},
+        "world": {
+            "shift": list(opts.shift),
+            "perception_error": opts.uncertainty,
+            "perception_seed": opts.seed,
+            "uncertainty": max(opts.uncertainty, 0.02),
+        },
+    }
+    for table, values in opts.avatar_extra.items():
+        if isinstance(values, dict):
+            avatar.setdefault(table, {}).update(values)
+        else:
+            avatar[table] = values
+    inp = {
+        "store": w / "input.sqlite",
+        "expected_delay": layout.expected_delay,
+        "zenoh": {"listen": [layout.input_endpoint]},
+        "http": {"port": layout.input_port, "token": layout.token},
+        "task": {"learner": opts.learner, "seed": opts.seed},
+    }
+    relay: dict[str, Any] = {
+        "scenario": opts.scenario,
+        "seed": opts.seed,
+        "stats_file": w / "netem-stats.json",
+        "stats_interval": 0.5,
+        "input": {"connect": [layout.input_endpoint]},
+        "avatar": {"connect": [layout.avatar_endpoint]},
+        **opts.relay_extra,
+    }
+    paths = {"avatar": w / "avatar.toml", "input": w / "input.toml", "netem": w / "netem.toml"}
+    for name, data in (("avatar", avatar), ("input", inp), ("netem", relay)):
+        paths[name].write_text(dump_toml(data), encoding="utf-8")
+    return paths
+
+
+# ---------------------------------------------------------------------------------------------- processes
+class Daemons:
+    """The three daemons as subprocesses, logs in the work folder; stopped with SIGTERM."""
+
+    MODULES: ClassVar[dict[str, str]] = {
+        "avatar": "avatar_station",
+        "input": "input_station",
+        "netem": "netem",
+    }
+
+    def __init__(self, workdir: Path, configs: dict[str, Path]) -> None:
+        self.workdir = workdir
+        self.configs = configs
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+
+    def start(self, name: str) -> subprocess.Popen[bytes]:
+        log = open(self.workdir / f"{name}.log", "ab")  # noqa: SIM115 - lives as long as the process
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        proc = subprocess.Popen(
+            [sys.executable, "-m", self.MODULES[name], "--config", str(self.configs[name])],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=env,
+            cwd=self.workdir,
+        )
+        log.close()
+        self.procs[name] = proc
+        return proc
+
+    def check_alive(self) -> None:
+        for name, proc in self.procs.items():
+            if proc.poll() is not None:
+                raise ScenarioError(
+                    f"the {name} daemon exited with code {proc.returncode}; see {self.log_tail(name)}"
+                )
+
+    def log_tail(self, name: str, lines: int = 15) -> str:
+        try:
+            text = (self.workdir / f"{name}.log").read_text(errors="replace").splitlines()
+        except OSError:
+            return "(no log)"
+        return "\n".join(text[-lines:])
+
+    def stop(self, name: str, timeout: float = 20.0) -> int | None:
+        proc = self.procs.get(name)
+        if proc is None:
+            return None
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5)
+        return proc.returncode
+
+    def stop_all(self) -> dict[str, int | None]:
+        return {name: self.stop(name) for name in list(self.procs)}
+
+
+def wait_until(
+    predicate: Any, timeout: float, what: str, daemons: Daemons | None = None, poll: float = 0.1
+) -> Any:
+    deadline = time.monotonic() + timeout
+    last_error: Exception | None = None
+    while time.monotonic() < deadline:
+        if daemons is not None:
+            daemons.check_alive()
+        try:
+            value = predicate()
+            if value:
+                return value
+        except (urllib.error.URLError, ConnectionError, TimeoutError, OSError, ValueError) as exc:
+            last_error = exc
+        time.sleep(poll)
+    raise ScenarioError(
+        f"timed out after {timeout:.0f} s waiting for {what}" + (f" ({last_error})" if last_error else "")
+    )
+
+
+# ---------------------------------------------------------------------------------------------- the run
+def _progress_line(job: dict[str, Any]) -> str:
+    status = job.get("status") or {}
+    cost = status.get("best_cost")
+    parts = [f"{job['state']:<10}", f"updates {status.get('update_count', 0):>3}"]
+    if cost is not None:
+        parts.append(f"best cost {cost:.3f}")
+    if status.get("fingers") is not None:
+        parts.append(f"fingers {status['fingers']}")
+    return "  ".join(parts)
+
+
+class Stack:
+    """The three daemons of a run, up and linked (or attached to running ones): a context manager.
+
+    On entry it writes the configs, starts the daemons, and waits until both HTTP endpoints answer and
+    heartbeats cross the link both ways; on exit it stops them with SIGTERM (``exit_codes``). Tests use
+    it to drive the stations in ways a scenario run does not.
+    """
+
+    def __init__(self, opts: RunOptions, say: Any = None) -> None:
+        self.opts = opts
+        self.say = say or (lambda *_: None)
+        self.scenario = load_scenario(opts.scenario)
+        self.delay = self.scenario.one_way_delay
+        self._tmp = tempfile.TemporaryDirectory(prefix="mmt-run-") if opts.keep is None else None
+        self.workdir = Path(self._tmp.name) if self._tmp else Path(opts.keep)  # type: ignore[arg-type]
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        self.daemons: Daemons | None = None
+        self.layout: Layout | None = None
+        self.exit_codes: dict[str, int | None] = {}
+        self.input_url, self.avatar_url, self.token = opts.input_url, opts.avatar_url, opts.token
+
+    @property
+    def stats_file(self) -> Path | None:
+        return None if self.daemons is None else self.workdir / "netem-stats.json"
+
+    def __enter__(self) -> Stack:
+        try:
+            if not self.opts.attach:
+                self.layout = make_layout(self.workdir, self.delay)
+                self.daemons = Daemons(self.workdir, write_configs(self.layout, self.opts))
+                self.input_url, self.avatar_url = self.layout.input_url, self.layout.avatar_url
+                self.token = self.layout.token
+                self.say(f"scenario {self.opts.scenario}: {self.scenario.description}")
+                self.say(f"starting the avatar station, the input station and the relay in {self.workdir}")
+                for name in ("avatar", "input", "netem"):
+                    self.daemons.start(name)
+            self.wait_up()
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+        return self
+
+    def wait_up(self) -> None:
+        startup = 120.0 + 6 * self.delay
+        for url, what in ((self.avatar_url, "avatar"), (self.input_url, "input")):
+            wait_until(
+                lambda url=url: http_json("GET", f"{url}/health", timeout=2)["status"] == "ok",
+                startup,
+                f"the {what} station's HTTP endpoint",
+                self.daemons,
+            )
+        wait_until(
+            lambda: (
+                http_json("GET", f"{self.input_url}/health", timeout=2)["peer"]["reachable"]
+                and http_json("GET", f"{self.avatar_url}/health", timeout=2)["peer"]["reachable"]
+            ),
+            60.0 + 20 * self.delay,
+            "heartbeats to cross the link both ways",
+            self.daemons,
+        )
+        self.say("link up: heartbeats cross both ways")
+
+    def __exit__(self, *exc: object) -> None:
+        if self.daemons is not None:
+            self.exit_codes = self.daemons.stop_all()
+
+    def cleanup(self) -> None:
+        if self._tmp is not None:
+            self._tmp.cleanup()
+
+    # ------------------------------------------------------------------ driving it
+    def submit(self, object_kind: str, *, seed: int = 0, learner: str = "pi2", **task: Any) -> dict[str, Any]:
+        """A scripted demonstration of ``object_kind`` through the input station's API."""
+        return http_json(
+            "POST",
+            f"{self.input_url}/demonstrations",
+            {
+                "object": object_kind,
+                "scripted": {"seed": seed},
+                "task": {"learner": learner, "seed": seed, **task},
+            },
+            token=self.token,
+        )
+
+    def input_job(self, job_id: str) -> dict[str, Any]:
+        return http_json("GET", f"{self.input_url}/jobs/{job_id}")
+
+    def avatar_job(self, job_id: str) -> dict[str, Any]:
+        return http_json("GET", f"{self.avatar_url}/jobs/{job_id}")
+
+    def follow(self, job_id: str, timeout: float, t0: float | None = None) -> dict[str, Any]:
+        """Poll the input station's delayed view of ``job_id`` until its result arrives (progress lines
+        through ``say``); return the view."""
+        t0 = time.time() if t0 is None else t0
+        last = ""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.daemons is not None:
+                self.daemons.check_alive()
+            job = self.input_job(job_id)
+            line = _progress_line(job)
+            if line != last:
+                self.say(f"  [{time.time() - t0:7.2f} s] {line}")
+                last = line
+            if job.get("result") is not None:
+                return job
+            time.sleep(0.2)
+        raise ScenarioError(f"job {job_id} did not finish within {timeout:.0f} s")
+
+
+def run_scenario(opts: RunOptions) -> dict[str, Any]:
+    """Run one scenario (see the module docstring) and return the report."""
+    say = (lambda *_: None) if opts.quiet else (lambda msg: print(msg, flush=True))
+    stack = Stack(opts, say)
+    try:
+        with stack:
+            t0 = time.time()
+            submitted = stack.submit(opts.object, seed=opts.seed, learner=opts.learner)
+            job_id = submitted["job_id"]
+            say(
+                f"demonstration sent as job {job_id} ({submitted['request_bytes']} bytes on the wire, "
+                f"{submitted['raw_bytes']} raw)"
+            )
+            job = stack.follow(job_id, opts.timeout, t0)
+            avatar_job = stack.avatar_job(job_id)
+        relay_stats = _read_json(stack.stats_file)  # the relay writes its final counters as it stops
+    finally:
+        stack.cleanup()
+    report = build_report(opts, job_id, job, avatar_job, relay_stats, t0, stack.exit_codes)
+    if opts.report is not None:
+        opts.report.parent.mkdir(parents=True, exist_ok=True)
+        opts.report.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    say(summary(report))
+    return report
+
+
+def _read_json(path: Path | None) -> dict[str, Any] | None:
+    if path is None:
+        return None
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def build_report(
+    opts: RunOptions,
+    job_id: str,
+    job: dict[str, Any],
+    avatar_job: dict[str, Any],
+    relay_stats: dict[str, Any] | None,
+    t0: float,
+    exit_codes: dict[str, int | None],
+) -> dict[str, Any]:
+    s = avatar_job.get("summary", {})
+    timings = s.get("timings", {})
+    result = job.get("result") or {}
+
+    def rel(t: float | None) -> float | None:
+        return None if t is None else round(t - t0, 4)
+
+    up = (relay_stats or {}).get("up", {}).get("delay", {})
+    return {
+        "scenario": opts.scenario,
+        "object": opts.object,
+        "shift": list(opts.shift),
+        "uncertainty": opts.uncertainty,
+        "learner": opts.learner,
+        "seed": opts.seed,
+        "job_id": job_id,
+        "status": result.get("state", job.get("state")),
+        "dmp_only_success": s.get("dmp_only_success"),
+        "updates": int(s.get("updates", 0)),
+        "rollouts": int(s.get("rollouts", 0)),
+        "attempts": len(s.get("attempts", [])),
+        "final_cost": s.get("final_cost"),
+        "fingers": s.get("fingers"),
+        "lifted": bool(s.get("lifted", False)),
+        "error": s.get("error"),
+        "one_way_delay_s": up.get("mean"),
+        "timeline": {
+            "demo_sent": rel(job.get("sent_at")),
+            "received_at_avatar": rel(timings.get("received_at")),
+            "plan_ready": rel(timings.get("plan_ready_at")),
+            "deployed": rel(timings.get("deployed_at")),
+            "result_at_input": rel(job.get("result_received_at")),
+        },
+        "input_view": [
+            {"seq": v["seq"], "state": v["state"], "at": rel(v["received_at"]), "sent": rel(v["sent_at"])}
+            for v in job.get("views", [])
+        ],
+        "http_status": avatar_job,
+        "relay": relay_stats,
+        "exit_codes": exit_codes,
+    }
+
+
+def summary(report: dict[str, Any]) -> str:
+    t = report["timeline"]
+    delay = report["one_way_delay_s"]
+
+    def fmt(v: float | None) -> str:
+        return "   —   " if v is None else f"{v:7.2f}"
+
+    lines = [
+        "",
+        f"job {report['job_id']}: {report['status'].upper()}",
+        f"  object {report['object']} moved by {report['shift']} m, perceived {report['uncertainty']} m off; "
+        f"learner {report['learner']}, seed {report['seed']}",
+        f"  DMP alone would have {'grasped' if report['dmp_only_success'] else 'failed'}; "
+        f"{report['updates']} learning updates, {report['rollouts']} simulated roll-outs, "
+        f"{report['attempts']} deployment attempt(s)",
+        f"  fingers {report['fingers']}, lifted {report['lifted']}, final cost "
+        f"{report['final_cost'] if report['final_cost'] is None else round(report['final_cost'], 4)}",
+        f"  one-way delay measured on the link: {'—' if delay is None else f'{delay * 1000:.1f} ms'}",
+        "  timeline (s):  sent "
+        + fmt(t["demo_sent"])
+        + "  at avatar "
+        + fmt(t["received_at_avatar"])
+        + "  plan ready "
+        + fmt(t["plan_ready"])
+        + "  deployed "
+        + fmt(t["deployed"])
+        + "  result at input "
+        + fmt(t["result_at_input"]),
+    ]
+    if report.get("error"):
+        lines.append(f"  error: {report['error']}")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------- CLI
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="mmt-scenario", description="Run one demonstration through a delay scenario."
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+    sub.add_parser("list", help="the named delay scenarios")
+    r = sub.add_parser("run", help="run one scenario end to end")
+    r.add_argument("name")
+    r.add_argument("--object", choices=("box", "cylinder", "cube"), default="box")
+    r.add_argument("--shift", nargs=2, type=float, metavar=("DX", "DY"), default=(0.0, 0.0))
+    r.add_argument("--uncertainty", type=float, default=0.0, metavar="M")
+    r.add_argument("--learner", choices=("pi2", "pibb", "power", "enac"), default="pi2")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--report", type=Path)
+    r.add_argument("--workers", type=int, default=2, help="farm worker processes at the avatar")
+    r.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT, help="seconds the job may take")
+    r.add_argument("--keep", type=Path, help="keep configs, stores and logs in this folder")
+    r.add_argument("--attach", action="store_true", help="use running daemons instead of starting them")
+    r.add_argument("--input-url", default="http://127.0.0.1:8460")
+    r.add_argument("--avatar-url", default="http://127.0.0.1:8470")
+    r.add_argument("--token", default=os.environ.get("MMT_TOKEN", ""), help="bearer token (or MMT_TOKEN)")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.command == "list":
+        for name in scenario_names():
+            s = load_scenario(name)
+            print(f"{name:18s} {s.one_way_delay * 1000:8.1f} ms  {s.description}")
+        return 0
+    try:
+        load_scenario(args.name)
+    except Exception as exc:
+        print(f"mmt-scenario: {exc}", file=sys.stderr)
+        return 2
+    if not 0.0 <= args.uncertainty <= 0.5:
+        print("mmt-scenario: --uncertainty must be between 0 and 0.5 m", file=sys.stderr)
+        return 2
+    opts = RunOptions(
+        scenario=args.name,
+        object=args.object,
+        shift=(float(args.shift[0]), float(args.shift[1])),
+        uncertainty=args.uncertainty,
+        learner=args.learner,
+        seed=args.seed,
+        workers=args.workers,
+        report=args.report,
+        timeout=args.timeout,
+        keep=args.keep,
+        attach=args.attach,
+        input_url=args.input_url,
+        avatar_url=args.avatar_url,
+        token=args.token,
+    )
+    try:
+        report = run_scenario(opts)
+    except ScenarioError as exc:
+        print(f"mmt-scenario: {exc}", file=sys.stderr)
+        return 1
+    return 0 if report["status"] == "succeeded" else 1
