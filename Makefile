@@ -5,7 +5,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install demo test slow bench lint clean
+.PHONY: install demo grasp-demo test slow bench lint clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -17,6 +17,10 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 demo: $(STAMP)
+	$(VENV)/bin/mmt-scenario run moon --object box --shift 0.10 0.05 --uncertainty 0.04 --seed 2 \
+		--report out/moon-report.json
+
+grasp-demo: $(STAMP)
 	MUJOCO_GL=egl $(PY) -m avatar_station.demo --object box --shift 0.08 0.05 --render out/demo.png
 
 test: $(STAMP)

@@ -1,0 +1,176 @@
+"""The two-site service end to end: real daemons (subprocesses) on loopback, through the netem relay."""
+
+from __future__ import annotations
+
+import statistics
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from common import codec, keys
+from common.messages import DmpSpec, JobRequest, JobStatus
+from common.operator import scripted_demo
+from common.transport import Transport
+from common.zenoh_config import ZenohSettings, wait_matching
+from input_station.demos import encode_job
+from input_station.scenario import RunOptions, Stack, http_json, run_scenario
+
+# The box moved 10 cm and 5 cm during the delay and perceived 4 cm off towards +y (across the fingers,
+# perception seed 2): the DMP alone fails on the robot; re-planning in the true world fixes it.
+SHIFT = (0.10, 0.05)
+UNCERTAINTY = 0.04
+SEED = 2
+
+
+def test_a_job_through_lan_succeeds_and_http_matches_the_report(tmp_path: Path) -> None:
+    report = run_scenario(
+        RunOptions(
+            "lan",
+            shift=SHIFT,
+            uncertainty=UNCERTAINTY,
+            seed=SEED,
+            workers=1,
+            quiet=True,
+            report=tmp_path / "report.json",
+        )
+    )
+    assert report["status"] == "succeeded", report.get("error")
+    http = report["http_status"]
+    assert http["state"] == "succeeded" and http["job_id"] == report["job_id"]
+    s = http["summary"]
+    assert report["updates"] == s["updates"] and report["rollouts"] == s["rollouts"]
+    assert report["fingers"] == s["fingers"] >= 2 and report["lifted"] is True
+    assert report["dmp_only_success"] is False and report["attempts"] == 2
+    t = report["timeline"]
+    order = [t["demo_sent"], t["received_at_avatar"], t["plan_ready"], t["deployed"], t["result_at_input"]]
+    assert all(v is not None for v in order) and order == sorted(order)
+    assert report["exit_codes"] == {"avatar": 0, "input": 0, "netem": 0}
+    assert (tmp_path / "report.json").exists()
+
+
+def test_a_300_ms_link_delays_the_operators_view_by_that_much(tmp_path: Path) -> None:
+    scenario = tmp_path / "link300.toml"
+    scenario.write_text(
+        'name = "link300"\ndescription = "300 ms +- 30 ms"\nexpected_delay = 0.33\n\n'
+        '[link]\ndelay = 0.300\njitter = 0.030\njitter_distribution = "uniform"\nfifo = true\n'
+    )
+    with Stack(RunOptions(str(scenario), workers=0, quiet=True)) as stack:
+        job_id = stack.submit("box")["job_id"]
+        view = stack.follow(job_id, timeout=120)
+        events = http_json("GET", f"{stack.avatar_url}/jobs/{job_id}/events")
+    stats = codec_json(stack.stats_file)
+    measured = stats["up"]["delay"]["mean"]
+    assert abs(measured - 0.300) <= 0.020
+    at_avatar = {e["seq"]: e["t"] for e in events}
+    lags = [v["received_at"] - at_avatar[v["seq"]] for v in view["views"] if v["seq"] in at_avatar]
+    assert len(lags) >= 3
+    down = stats["down"]["delay"]["mean"]
+    assert abs(statistics.median(lags) - down) <= 0.030
+    assert abs(statistics.median(lags) - 0.300) <= 0.040
+    stack.cleanup()
+
+
+def codec_json(path: Path | None) -> dict:  # type: ignore[type-arg]
+    import json
+
+    assert path is not None
+    return json.loads(path.read_text())
+
+
+@pytest.fixture(scope="module")
+def lan_stack() -> Iterator[Stack]:
+    stack = Stack(RunOptions("lan", workers=0, quiet=True))
+    with stack:
+        yield stack
+    stack.cleanup()
+
+
+def _valid_request() -> JobRequest:
+    return encode_job(scripted_demo("box"), "box", [0.0, 0.0, 0.035, 0.0, 0.0, 0.0])
+
+
+def _bad_payloads() -> dict[str, tuple[str, bytes]]:
+    good = _valid_request()
+    wrong_version = JobRequest.model_construct(**{**dict(good), "schema_version": 99})
+    nan_weights = np.array(good.dmp.weights)
+    nan_weights[2, 7] = np.nan
+    nan_dmp = DmpSpec.model_construct(**{**dict(good.dmp), "weights": nan_weights})
+    nan_request = JobRequest.model_construct(**{**dict(good), "dmp": nan_dmp})
+    out: dict[str, tuple[str, bytes]] = {}
+    for reason, build in (
+        ("malformed", lambda jid: b"\xc1\xff not msgpack at all"),
+        ("schema_version", lambda jid: codec.encode(wrong_version.model_copy(update={"job_id": jid}))),
+        ("non_finite", lambda jid: codec.encode(nan_request.model_copy(update={"job_id": jid}))),
+        ("too_large", lambda jid: msgpack.packb({"type": "JobRequest", "pad": b"\0" * 70_000})),
+    ):
+        jid = str(uuid.uuid4())
+        out[reason] = (jid, build(jid))
+    return out
+
+
+def test_malformed_uplink_messages_are_rejected_with_a_reason_and_the_next_job_succeeds(
+    lan_stack: Stack,
+) -> None:
+    assert lan_stack.layout is not None
+    probe = Transport(ZenohSettings(mode="client", connect=[lan_stack.layout.input_endpoint]))
+    try:
+        probe.subscribe(keys.JOB_STATUSES)
+        bad = _bad_payloads()
+        for _reason, (job_id, payload) in bad.items():
+            pub = probe.publisher(keys.job_request(job_id))
+            assert wait_matching(pub, 10.0), "the relay's uplink subscriber is not visible"
+            pub.put(payload)
+        rejected: dict[str, str] = {}
+        deadline = time.monotonic() + 30
+        ids = {job_id: reason for reason, (job_id, _) in bad.items()}
+        while len(rejected) < len(bad) and time.monotonic() < deadline:
+            item = probe.inbox.get(timeout=max(deadline - time.monotonic(), 0.1))
+            if item is None:
+                break
+            status = codec.decode(item.payload, expect=JobStatus)
+            if status.job_id in ids and status.state == "rejected":
+                rejected[status.job_id] = status.error or ""
+        assert set(rejected) == set(ids), "every bad message is reported on the downlink"
+        for job_id, reason in ids.items():
+            assert rejected[job_id].startswith(reason), (reason, rejected[job_id])
+            view = lan_stack.avatar_job(job_id)
+            assert view["state"] == "rejected" and view["summary"]["reason"] == reason
+        health = http_json("GET", f"{lan_stack.avatar_url}/health")
+        assert health["status"] == "ok"
+        assert health["link"]["rejections_by_reason"] == dict.fromkeys(ids.values(), 1)
+    finally:
+        probe.close()
+    job_id = lan_stack.submit("box")["job_id"]
+    view = lan_stack.follow(job_id, timeout=120)
+    assert view["result"]["state"] == "succeeded"
+
+
+def test_state_changing_endpoints_need_the_token(lan_stack: Stack) -> None:
+    import urllib.error
+
+    body = {"object": "box", "scripted": {}}
+    with pytest.raises(urllib.error.HTTPError) as missing:
+        http_json("POST", f"{lan_stack.input_url}/demonstrations", body)
+    assert missing.value.code == 401
+    with pytest.raises(urllib.error.HTTPError) as wrong:
+        http_json("POST", f"{lan_stack.input_url}/demonstrations", body, token="not-it")
+    assert wrong.value.code == 403
+    with pytest.raises(urllib.error.HTTPError) as cancel:
+        http_json("POST", f"{lan_stack.avatar_url}/jobs/{uuid.uuid4()}/cancel", {})
+    assert cancel.value.code == 401
+
+
+def test_metrics_and_openapi_are_served(lan_stack: Stack) -> None:
+    import urllib.request
+
+    text = urllib.request.urlopen(f"{lan_stack.avatar_url}/metrics", timeout=5).read().decode()
+    assert "# TYPE mmt_avatar_jobs gauge" in text and 'mmt_avatar_jobs{state="succeeded"}' in text
+    spec = http_json("GET", f"{lan_stack.avatar_url}/openapi.json")
+    assert {"/health", "/jobs", "/jobs/{job_id}", "/jobs/{job_id}/events", "/metrics"} <= set(spec["paths"])
+    docs = urllib.request.urlopen(f"{lan_stack.avatar_url}/docs", timeout=5).read().decode()
+    assert "swagger" in docs.lower()
