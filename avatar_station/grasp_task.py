@@ -61,6 +61,7 @@ WORLDS: tuple[str, ...] = ("perceived", "randomized", "true")
 TILT_BOUND = 0.15  # rad: roll and pitch of the learned goal stay this close to the decoded top grasp
 MIN_XY_BOUND = 0.02  # m: the learned goal may always move this far in x and y
 MIN_YAW_BOUND = 0.15  # rad: … and turn this far in yaw
+OPTIONAL_METRICS = ("ik_error", "ik_rot_error", "joint_margin")
 
 
 # ---------------------------------------------------------------------------------------------- worlds
@@ -191,6 +192,10 @@ class GraspTask:
             "table_penalty": terms.table,
             "accel": terms.accel,
         }
+        for name in OPTIONAL_METRICS:  # the arm scene's inverse-kinematics residuals, when present
+            value = getattr(result, name, None)
+            if value is not None:
+                metrics[name] = np.asarray(value, dtype=float)
         return TaskResult(terms.accel_steps, terms.terminal, result.success.copy(), metrics)
 
     def simulate(

@@ -209,13 +209,25 @@ def split(batch_size: int, parts: int) -> list[tuple[int, int]]:
 
 
 def result_arrays(result: GraspResult) -> dict[str, np.ndarray]:
-    """A result as plain arrays (what a worker sends back)."""
-    return {name: np.asarray(getattr(result, name)) for name in RESULT_FIELDS}
+    """A result as plain arrays (what a worker sends back); optional fields that are ``None`` (the arm
+    scene's IK residuals in the floating scene) are left out."""
+    out = {}
+    for name in RESULT_FIELDS:
+        value = getattr(result, name)
+        if value is not None:
+            out[name] = np.asarray(value)
+    return out
 
 
 def merge_results(parts: Sequence[Mapping[str, np.ndarray]]) -> GraspResult:
-    """Chunks' results (in order) joined into one :class:`GraspResult`."""
-    return GraspResult(**{name: np.concatenate([p[name] for p in parts]) for name in RESULT_FIELDS})
+    """Chunks' results (in order) joined into one :class:`GraspResult`; an optional field is kept only if
+    every chunk has it."""
+    joined = {
+        name: np.concatenate([p[name] for p in parts])
+        for name in RESULT_FIELDS
+        if all(name in p for p in parts)
+    }
+    return GraspResult(**joined)
 
 
 _BUILD_TAKES_SCENE = "scene" in inspect.signature(GraspSimulator.build).parameters

@@ -1,0 +1,150 @@
+"""Robot-farm throughput: grasp roll-outs per second in process and on 1 and 2 spawned workers, and a
+whole PI² learning run on the farm.
+
+Run: ``python bench/farm.py`` (part of ``make bench``). Four-second roll-outs (the 2 s DMP reach of the
+scripted box demonstration, then close, hold, lift, hold) in the floating-hand scene holding only the box,
+the box up to 3 cm off in each roll-out (a mix of grasps and misses, as during learning). Batches of 8 (a
+learning update: the noise-free policy and 7 roll-outs) and 32; each rate is the median of ``--repeats``
+batches after a warm-up batch. Targets (issue "learning"): 2 workers ≥ 1.7× one worker; one worker within
+10 % of in-process; a 100-update × 7-roll-out PI² run on 2 workers under 60 s (the task is told never to
+succeed, so every update runs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+from collections.abc import Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from avatar_station.farm import Evaluator, FarmConfig, InProcessEvaluator, ProcessFarm
+from avatar_station.grasp_task import (
+    GraspLearning,
+    GraspSetup,
+    GraspTask,
+    PerceptionUncertainty,
+    grasp_problem,
+)
+from avatar_station.learning import LearningLoop, TaskResult
+from common import dmp
+from common.operator import scripted_demo, split_demo
+from common.scene import DEFAULT_HAND_POSE, OBJECTS
+from common.sim import GraspTiming
+
+BOX = OBJECTS["box"].default_pose
+
+
+def box_demo() -> tuple[dmp.Dmp, GraspTiming]:
+    reach, timing = split_demo(scripted_demo("box", BOX))
+    return dmp.fit(reach.times, reach.poses), timing
+
+
+def batch(policy: dmp.Dmp, size: int, seed: int = 0) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    objects = np.repeat(BOX[None], size, axis=0)
+    objects[:, :2] += np.random.default_rng(seed).uniform(-0.03, 0.03, (size, 2))
+    return np.repeat(policy.rollout()[1][None], size, axis=0), objects
+
+
+def rate(evaluator: Evaluator, policy: dmp.Dmp, timing: GraspTiming, size: int, repeats: int) -> float:
+    """Median roll-outs per second over ``repeats`` batches (after one warm-up batch)."""
+    trajectories, objects = batch(policy, size)
+
+    def run() -> object:
+        return evaluator.evaluate("box", trajectories, policy.dt, timing, objects)
+
+    run()
+    return size / median_seconds(run, repeats)
+
+
+def median_seconds(fn: Callable[[], object], repeats: int) -> float:
+    samples = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        samples.append(time.perf_counter() - start)
+    return statistics.median(samples)
+
+
+def throughput(repeats: int) -> list[str]:
+    policy, timing = box_demo()
+    rates: dict[tuple[str, int], float] = {}
+    sizes = (8, 32)
+    with InProcessEvaluator() as local:
+        for size in sizes:
+            rates["in-process", size] = rate(local, policy, timing, size, repeats)
+    for workers in (1, 2):
+        with ProcessFarm(FarmConfig(workers=workers)) as farm:
+            for size in sizes:
+                rates[f"{workers} worker{'s' if workers > 1 else ''}", size] = rate(
+                    farm, policy, timing, size, repeats
+                )
+    lines = [
+        f"{'backend':>12} {'batch':>5} {'roll-outs/s':>11} {'vs in-proc':>10} {'vs 1 worker':>11}",
+    ]
+    for (name, size), r in rates.items():
+        local_rate, one = rates["in-process", size], rates["1 worker", size]
+        lines.append(f"{name:>12} {size:>5} {r:>11.1f} {r / local_rate:>9.2f}× {r / one:>10.2f}×")
+    for size in sizes:
+        scaling = rates["2 workers", size] / rates["1 worker", size]
+        overhead = 1.0 - rates["1 worker", size] / rates["in-process", size]
+        lines.append(
+            f"batch {size}: scaling 1 → 2 workers {scaling:.2f}× (target ≥ 1.70×), "
+            f"farm overhead on 1 worker {100 * overhead:+.1f} % (target ≤ 10 %)"
+        )
+    return lines
+
+
+class NeverSucceeds:
+    """A grasp task whose roll-outs never count as successes, so the loop runs every update."""
+
+    def __init__(self, inner: GraspTask) -> None:
+        self.inner = inner
+
+    def goal_bounds(self):  # type: ignore[no-untyped-def]
+        return self.inner.goal_bounds()
+
+    def evaluate(
+        self, times: NDArray[np.float64], trajectories: NDArray[np.float64], seeds: NDArray[np.int64]
+    ) -> TaskResult:
+        r = self.inner.evaluate(times, trajectories, seeds)
+        return TaskResult(r.state_costs, r.terminal_costs, np.zeros_like(r.success), r.metrics)
+
+
+def learning_run(workers: int, updates: int) -> list[str]:
+    policy, timing = box_demo()
+    true = BOX + np.array([0.0, 0.05, 0.0, 0.0, 0.0, 0.0])
+    setup = GraspSetup("box", DEFAULT_HAND_POSE, BOX, BOX, timing, true, PerceptionUncertainty(0.05))
+    learning = GraspLearning(world="true", max_updates=updates)
+    with ProcessFarm(FarmConfig(workers=workers)) as farm:
+        problem = grasp_problem(policy, setup, farm, learning)
+        loop = LearningLoop(problem.dmp, NeverSucceeds(problem.task), problem.settings, seed=0)
+        start = time.perf_counter()
+        result = loop.run()
+        seconds = time.perf_counter() - start
+    rollouts = sum(1 + len(r.rollout_costs) for r in result.history)
+    return [
+        f"PI² {updates} updates × {learning.n_rollouts} roll-outs (+ the noise-free policy) on {workers} "
+        f"workers: {seconds:.1f} s wall, {rollouts} roll-outs, {rollouts / seconds:.1f} roll-outs/s "
+        f"(target under 60 s); final cost {result.history[-1].mean_cost:.3f}"
+    ]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--updates", type=int, default=100)
+    parser.add_argument("--skip-learning", action="store_true")
+    args = parser.parse_args()
+    print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
+    print("\n".join(throughput(args.repeats)))
+    if not args.skip_learning:
+        print("\n".join(learning_run(2, args.updates)))
+    print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+
+
+if __name__ == "__main__":
+    main()
