@@ -202,6 +202,8 @@ class Pipeline:
                 "succeeded_in_simulation": plan.succeeded,
                 "best_cost": float(plan.result.history[-1].best_cost) if plan.result.history else None,
                 "goal": _floats(plan.policy_dmp.goal),
+                "rollouts": sum(len(h.rollout_costs) + 1 for h in plan.result.history),
+                "costs": [float(h.mean_cost) for h in plan.result.history],
             }
             self.store.put_artifact(job_id, f"policy-{a}", _dmp_json(plan.policy_dmp))
             timings = self._timings(self.store.get(job_id) or rec, plan_ready_at=self.clock())
@@ -277,9 +279,11 @@ class Pipeline:
         )
 
     def _perceive(self, rec: JobRecord, request: JobRequest, received: Dmp, timing: Any) -> JobRecord:
+        # The (simulated) world's part of the job happens again on a resumed job: it is deterministic,
+        # and a restarted avatar's world must be the one the job was planned against.
+        self.robot.begin_job(request.object_kind, request.object_pose)
         if "perceived_pose" in rec.summary:
             return rec
-        self.robot.begin_job(request.object_kind, request.object_pose)
         perceived = self.robot.perceive(request.object_kind)
         true = self.robot.true_pose(request.object_kind)
         hand = self.robot.hand_pose()
@@ -334,7 +338,13 @@ class Pipeline:
             )
         checkpoint = self.store.load_checkpoint(job_id)
         state = checkpoint["loop"] if checkpoint and checkpoint.get("attempt") == attempt else None
-        progress = self._progress(job_id, attempt, world)
+        before = {
+            "updates": sum(int(a["updates"]) for a in attempts),
+            "rollouts": sum(int(a["rollouts"]) for a in attempts),
+            "costs": [c for a in attempts for c in a["costs"]],
+            "best_cost": min((a["best_cost"] for a in attempts if a["best_cost"] is not None), default=None),
+        }
+        progress = self._progress(job_id, attempt, world, before)
         return learn_grasp(
             base,
             plan_setup,
@@ -346,38 +356,43 @@ class Pipeline:
         )
 
     def _progress(
-        self, job_id: str, attempt: int, world: str
+        self, job_id: str, attempt: int, world: str, before: dict[str, Any]
     ) -> Callable[[UpdateReport, LearningLoop], None]:
+        """The learning callback: checkpoint the loop and publish the update, in one store transaction.
+
+        Totals are derived from the loop's own history (restored with it) plus the finished attempts'
+        ``before``, so a job resumed after a crash counts exactly as one that never stopped.
+        """
+
         def progress(report: UpdateReport, loop: LearningLoop) -> None:
-            self.store.save_checkpoint(job_id, {"attempt": attempt, "world": world, "loop": loop.state()})
-            rec = self.store.get(job_id)
-            assert rec is not None
-            s = rec.summary
-            simulated = len(report.rollout_costs) + 1
+            history = loop.history
             with self._lock:
                 self._stats["updates_total"] += 1 if report.update > 0 else 0
-                self._stats["rollouts_total"] += simulated
-            best = float(report.best_cost)
-            costs = [*s.get("costs", []), float(report.mean_cost)]
+                self._stats["rollouts_total"] += len(report.rollout_costs) + 1
+            costs = [*before["costs"], *(float(h.mean_cost) for h in history)]
+            best = min(float(h.best_cost) for h in history)
+            if before["best_cost"] is not None:
+                best = min(best, before["best_cost"])
             self._change(
                 job_id,
                 state="simulating" if report.update == 0 else "learning",
                 kind="update",
+                checkpoint={"attempt": attempt, "world": world, "loop": loop.state()},
                 event={
                     "attempt": attempt,
                     "world": world,
                     "update": report.update,
                     "rollout_costs": [float(c) for c in report.rollout_costs],
-                    "best_cost": best,
+                    "best_cost": float(report.best_cost),
                     "mean_cost": float(report.mean_cost),
                     "fingers": report.fingers,
                     "success": bool(report.success),
                     "gamma": float(report.gamma),
                     "wall_time": float(report.wall_time),
                 },
-                updates=int(s.get("updates", 0)) + (1 if report.update > 0 else 0),
-                rollouts=int(s.get("rollouts", 0)) + simulated,
-                best_cost=min(best, s.get("best_cost", best)),
+                updates=before["updates"] + report.update,
+                rollouts=before["rollouts"] + sum(len(h.rollout_costs) + 1 for h in history),
+                best_cost=best,
                 final_cost=float(report.mean_cost),
                 fingers=None if report.fingers is None else int(report.fingers),
                 costs=costs,

@@ -184,10 +184,12 @@ class JobStore:
         state: str | None = None,
         kind: str = "state",
         event: Mapping[str, Any] | None = None,
+        checkpoint: Mapping[str, Any] | None = None,
         **summary: Any,
     ) -> JobRecord:
         """Change a job: merge ``summary`` fields, optionally move it to ``state``, bump its sequence
-        number and append one event (``kind``, ``event`` or the changed fields). One transaction."""
+        number, append one event (``kind``, ``event`` or the changed fields) and, if given, replace its
+        checkpoint. One transaction: a crash leaves either all of it or none."""
         if state is not None:
             _check_state(state)
         now = float(self._clock())
@@ -210,6 +212,12 @@ class JobStore:
                 "INSERT INTO events (job_id, seq, t, state, kind, data) VALUES (?, ?, ?, ?, ?, ?)",
                 (job_id, seq, now, new_state, kind, json.dumps(payload, allow_nan=False)),
             )
+            if checkpoint is not None:
+                db.execute(
+                    "INSERT INTO checkpoints (job_id, t, data) VALUES (?, ?, ?)"
+                    " ON CONFLICT(job_id) DO UPDATE SET t = excluded.t, data = excluded.data",
+                    (job_id, now, json.dumps(dict(checkpoint), allow_nan=False)),
+                )
             return _record(db.execute("SELECT * FROM jobs WHERE job_id = ?", (job_id,)).fetchone())
 
     def get(self, job_id: str) -> JobRecord | None:
