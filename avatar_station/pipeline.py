@@ -338,6 +338,9 @@ class Pipeline:
             )
         checkpoint = self.store.load_checkpoint(job_id)
         state = checkpoint["loop"] if checkpoint and checkpoint.get("attempt") == attempt else None
+        if state is not None:
+            log.info("job %s: resuming attempt %d after update %s", job_id, attempt, state.get("update"))
+            self._change(job_id, kind="resumed", event={"attempt": attempt, "update": state.get("update")})
         before = {
             "updates": sum(int(a["updates"]) for a in attempts),
             "rollouts": sum(int(a["rollouts"]) for a in attempts),

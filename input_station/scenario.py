@@ -244,6 +244,16 @@ class Daemons:
                 proc.wait(5)
         return proc.returncode
 
+    def kill(self, name: str) -> int | None:
+        """SIGKILL a daemon (a crash: no clean-up runs) and reap it; :meth:`start` brings it back."""
+        proc = self.procs.get(name)
+        if proc is None:
+            return None
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        return proc.returncode
+
     def stop_all(self) -> dict[str, int | None]:
         return {name: self.stop(name) for name in list(self.procs)}
 
@@ -351,18 +361,25 @@ class Stack:
             self._tmp.cleanup()
 
     # ------------------------------------------------------------------ driving it
-    def submit(self, object_kind: str, *, seed: int = 0, learner: str = "pi2", **task: Any) -> dict[str, Any]:
-        """A scripted demonstration of ``object_kind`` through the input station's API."""
-        return http_json(
-            "POST",
-            f"{self.input_url}/demonstrations",
-            {
-                "object": object_kind,
-                "scripted": {"seed": seed},
-                "task": {"learner": learner, "seed": seed, **task},
-            },
-            token=self.token,
-        )
+    def submit(
+        self,
+        object_kind: str,
+        *,
+        seed: int = 0,
+        learner: str = "pi2",
+        object_pose: Sequence[float] | None = None,
+        **task: Any,
+    ) -> dict[str, Any]:
+        """A scripted demonstration of ``object_kind`` through the input station's API (against the local
+        model's view of the object unless ``object_pose`` is given)."""
+        body: dict[str, Any] = {
+            "object": object_kind,
+            "scripted": {"seed": seed},
+            "task": {"learner": learner, "seed": seed, **task},
+        }
+        if object_pose is not None:
+            body["object_pose"] = [float(v) for v in object_pose]
+        return http_json("POST", f"{self.input_url}/demonstrations", body, token=self.token)
 
     def input_job(self, job_id: str) -> dict[str, Any]:
         return http_json("GET", f"{self.input_url}/jobs/{job_id}")
