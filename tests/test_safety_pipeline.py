@@ -1,0 +1,109 @@
+"""No trajectory reaches the robot outside the safety envelope: many random policies through the pipeline."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from avatar_station.config import FarmSettings, PipelineSettings, WorldSettings
+from avatar_station.farm import FarmConfig, InProcessEvaluator
+from avatar_station.pipeline import Pipeline
+from avatar_station.robot import Deployment, SimulatedRobot
+from avatar_station.safety import CHECK_STEP, SafetyLimits
+from avatar_station.store import JobStore
+from common import codec, keys
+from common.messages import DmpSpec, TaskSettings
+from common.operator import scripted_demo
+from common.sim import GraspTiming, commanded_poses
+from input_station.demos import encode_job
+
+
+class RecordingRobot(SimulatedRobot):
+    """The simulated robot, remembering every trajectory it was asked to execute."""
+
+    def __init__(self, settings: WorldSettings) -> None:
+        super().__init__(settings)
+        self.executed: list[tuple[np.ndarray, float, GraspTiming]] = []
+
+    def execute(self, reach: np.ndarray, dt: float, timing: GraspTiming, target: str) -> Deployment:
+        self.executed.append((np.array(reach), dt, timing))
+        return super().execute(reach, dt, timing, target)
+
+
+def independently_safe(reach: np.ndarray, dt: float, timing: GraspTiming, lim: SafetyLimits) -> bool:
+    """The envelope's limits recomputed here from the commanded motion, not through the checker."""
+    poses = commanded_poses(reach[None], dt, timing)[0][0]
+    every = round(CHECK_STEP / 0.002)
+    p = poses[::every]
+    v = np.diff(p[:, :3], axis=0) / CHECK_STEP
+    a = np.diff(v, axis=0) / CHECK_STEP
+    return bool(
+        np.all(p[:, :3] >= np.asarray(lim.workspace_low))
+        and np.all(p[:, :3] <= np.asarray(lim.workspace_high))
+        and p[:, 2].min() >= lim.min_height
+        and np.linalg.norm(v, axis=1).max() <= lim.max_speed
+        and np.linalg.norm(a, axis=1).max() <= lim.max_acceleration
+    )
+
+
+def test_random_policies_never_deploy_outside_the_envelope(tmp_path: Path) -> None:
+    rng = np.random.default_rng(11)
+    base = encode_job(scripted_demo("box"), "box", [0.0, 0.0, 0.035, 0.0, 0.0, 0.0])
+    dmp = base.dmp.to_dmp()
+    gain = float(np.linalg.norm(dmp.weight_response(), axis=1).max())  # metres per unit weight, at worst
+    store = JobStore(tmp_path / "jobs.sqlite")
+    robot = RecordingRobot(WorldSettings())
+    pipeline = Pipeline(
+        store=store,
+        robot=robot,
+        farm=FarmSettings(workers=0),
+        world=WorldSettings(),
+        settings=PipelineSettings(max_attempts=1),
+        notify=lambda rec: None,
+        evaluator=InProcessEvaluator(FarmConfig(workers=0)),
+    ).start()
+    n = 40
+    try:
+        for i in range(n):
+            # Peak deviations from 0 to 12 cm: the gentle ones still grasp, the wild ones swing through
+            # the workspace fast enough to break the speed and acceleration limits or dip to the table.
+            level = 0.12 * i / (n - 1)
+            weights = dmp.weights + rng.normal(0.0, level / gain, dmp.weights.shape)
+            weights[3:] = dmp.weights[3:]  # keep the orientation: the question is the envelope
+            goal = dmp.goal + np.r_[rng.normal(0.0, 0.004, 2), rng.normal(0.0, 0.004), 0, 0, 0]
+            spec = DmpSpec.from_dmp(dmp.with_weights(weights)).model_copy(update={"goal": goal})
+            request = base.model_copy(
+                update={"job_id": keys.new_job_id(), "dmp": spec, "task": TaskSettings(max_updates=0)}
+            )
+            store.add_job(request.job_id, codec.encode(request), {"object_kind": "box"})
+            pipeline.run(request.job_id)
+        jobs = store.jobs()
+    finally:
+        pipeline.close()
+        robot.close()
+        store.close()
+    limits = SafetyLimits()
+    assert robot.executed, "some random policies were deployed"
+    unsafe = [
+        i
+        for i, (reach, dt, timing) in enumerate(robot.executed)
+        if not independently_safe(reach, dt, timing, limits)
+    ]
+    assert unsafe == [], "every deployed trajectory lies inside the envelope"
+    rejected: list[dict[str, Any]] = [
+        j.summary for j in jobs if "safety envelope" in str(j.summary.get("error"))
+    ]
+    assert rejected, "some random policies were stopped by the envelope"
+    for s in rejected:
+        record = s["attempts"][-1]
+        assert record["safety"]["ok"] is False and record["safety"]["violations"]
+        assert "deployment" not in record  # it never reached the robot
+    states = {j.state for j in jobs}
+    assert states <= {"succeeded", "failed"} and len(jobs) == n
+    print(
+        f"\n{n} random policies: {len(robot.executed)} deployed (all inside the envelope), "
+        f"{len(rejected)} stopped by the envelope, "
+        f"{sum('no successful grasp' in str(j.summary.get('error')) for j in jobs)} failed in simulation"
+    )
