@@ -155,6 +155,12 @@ class GraspTask:
     ``evaluator`` runs the roll-outs, ``target`` names the object, ``timing`` the grasp after the reach,
     ``world`` places the object per roll-out, ``bounds`` limits the learned goal (``None``: unbounded),
     ``cost`` weighs acceleration and table force (its control weight is ignored: the learners add it).
+
+    In the ``randomized`` world one draw of the object pose says little about whether the noise-free
+    policy (row 0, the loop's stopping test) is robust: a lucky draw would stop learning at once. With
+    ``check_draws > 1`` row 0 is therefore simulated against that many draws (from its seed); its success
+    is "succeeds in at least ``check_success`` of them", its costs and metrics are their means, and the
+    metric ``success_rate`` says how often it grasped. Exploration roll-outs keep one draw each.
     """
 
     def __init__(
@@ -166,22 +172,36 @@ class GraspTask:
         *,
         bounds: GoalBounds | None = None,
         cost: CostWeights | None = None,
+        check_draws: int = 1,
+        check_success: float = 1.0,
     ) -> None:
         if not isinstance(timing, GraspTiming):
             raise ValueError(f"timing must be a GraspTiming, got {type(timing).__name__}")
+        if not isinstance(check_draws, int) or isinstance(check_draws, bool) or check_draws < 1:
+            raise ValueError(f"check_draws must be a positive integer, got {check_draws!r}")
+        if not (isinstance(check_success, int | float) and 0.0 < check_success <= 1.0):
+            raise ValueError(f"check_success must be a fraction in (0, 1], got {check_success!r}")
         self.evaluator = evaluator
         self.target = resolve_object(target)
         self.timing = timing
         self.world = world
         self.bounds = bounds
         self.cost = cost or CostWeights()
+        self.check_draws = check_draws if world.kind == "randomized" else 1
+        self.check_success = float(check_success)
 
     def goal_bounds(self) -> GoalBounds | None:
         return self.bounds
 
     def evaluate(self, times: Array, trajectories: Array, seeds: NDArray[np.int64]) -> TaskResult:
         """Simulate and score ``trajectories`` ``(B, N, 6)`` on the grid ``times`` ``(N,)``."""
-        result, terms = self.simulate(times, trajectories, seeds)
+        _, traj, s, _ = self._check(times, trajectories, seeds)
+        m = self.check_draws
+        if m > 1:  # row 0 against m draws of its own
+            draws = np.random.default_rng(int(s[0])).integers(0, 2**32, size=m, dtype=np.int64)
+            traj = np.concatenate([np.repeat(traj[:1], m, axis=0), traj[1:]])
+            s = np.concatenate([draws, s[1:]])
+        result, terms = self.simulate(times, traj, s)
         metrics = {
             "fingers": result.fingers.astype(float),
             "fingers_end": result.fingers_end.astype(float),
@@ -191,37 +211,56 @@ class GraspTask:
             "max_object_force": result.max_object_force,
             "table_penalty": terms.table,
             "accel": terms.accel,
+            "success_rate": result.success.astype(float),
         }
         for name in OPTIONAL_METRICS:  # the arm scene's inverse-kinematics residuals, when present
             value = getattr(result, name, None)
             if value is not None:
                 metrics[name] = np.asarray(value, dtype=float)
-        return TaskResult(terms.accel_steps, terms.terminal, result.success.copy(), metrics)
+        metrics = {k: _first_mean(v, m) for k, v in metrics.items()}
+        success = result.success[m - 1 :].copy()
+        success[0] = metrics["success_rate"][0] >= self.check_success
+        return TaskResult(terms.accel_steps[m - 1 :], _first_mean(terms.terminal, m), success, metrics)
 
     def simulate(
         self, times: ArrayLike, trajectories: ArrayLike, seeds: ArrayLike
     ) -> tuple[GraspResult, CostTerms]:
-        """The raw outcome and the cost terms of a batch (what :meth:`evaluate` reduces)."""
-        t = np.asarray(times, dtype=float)
-        traj = np.asarray(trajectories, dtype=float)
-        s = np.asarray(seeds)
-        if t.ndim != 1 or t.shape[0] < 2 or not np.all(np.isfinite(t)):
-            raise ValueError(f"times must be a finite 1-D grid of at least 2 steps, got shape {t.shape}")
-        if traj.ndim != 3 or traj.shape[1:] != (t.shape[0], 6):
-            raise ValueError(
-                f"trajectories must have shape (B, {t.shape[0]}, 6) on the grid, got {traj.shape}"
-            )
-        if s.shape != (traj.shape[0],):
-            raise ValueError(f"seeds must have shape ({traj.shape[0]},), one per roll-out, got {s.shape}")
-        dt = float(t[-1] - t[0]) / (t.shape[0] - 1)
-        if not (dt > 0 and np.allclose(np.diff(t), dt, rtol=1e-6, atol=1e-12)):
-            raise ValueError("times must be a uniform, increasing grid")
+        """The raw outcome and cost terms of a batch, one object pose per roll-out (from its seed)."""
+        _, traj, s, dt = self._check(times, trajectories, seeds)
         objects = self.world.object_poses(s)
         result = self.evaluator.evaluate(self.target, traj, dt, self.timing, objects)
         if len(result) != traj.shape[0]:
             raise RuntimeError(f"the evaluator returned {len(result)} results for {traj.shape[0]} roll-outs")
         terms = rollout_cost(traj, dt, result.fingers, result.max_table_force, cost=self.cost)
         return result, terms
+
+    @staticmethod
+    def _check(
+        times: ArrayLike, trajectories: ArrayLike, seeds: ArrayLike
+    ) -> tuple[Array, Array, NDArray[Any], float]:
+        t = np.asarray(times, dtype=float)
+        traj = np.asarray(trajectories, dtype=float)
+        s = np.asarray(seeds)
+        if t.ndim != 1 or t.shape[0] < 2 or not np.all(np.isfinite(t)):
+            raise ValueError(f"times must be a finite 1-D grid of at least 2 steps, got shape {t.shape}")
+        if traj.ndim != 3 or traj.shape[1:] != (t.shape[0], 6) or traj.shape[0] < 1:
+            raise ValueError(
+                f"trajectories must have shape (B, {t.shape[0]}, 6) on the grid, got {traj.shape}"
+            )
+        if s.shape != (traj.shape[0],) or not np.issubdtype(s.dtype, np.integer):
+            raise ValueError(
+                f"seeds must be ({traj.shape[0]},) integers, one per roll-out, got {s.dtype} {s.shape}"
+            )
+        dt = float(t[-1] - t[0]) / (t.shape[0] - 1)
+        if not (dt > 0 and np.allclose(np.diff(t), dt, rtol=1e-6, atol=1e-12)):
+            raise ValueError("times must be a uniform, increasing grid")
+        return t, traj, s, dt
+
+
+def _first_mean(a: Array, m: int) -> Array:
+    """``a`` with its first ``m`` rows replaced by their mean (row 0's draws folded into one row)."""
+    a = np.asarray(a, dtype=float)
+    return a if m == 1 else np.concatenate([[a[:m].mean()], a[m:]])
 
 
 # ---------------------------------------------------------------------------------------------- learning
@@ -237,10 +276,16 @@ class GraspLearning:
       (the height band is 7 cm at most and the table is below); no yaw unless the yaw is uncertain;
     - shape exploration 1 cm / 0.01 rad peak deviation: it barely moves the end pose (the forcing term
       fades with the phase) and more makes the acceleration term rival a finger;
-    - ``control_cost`` r = 3e-9: with the box DMP's weights (‖θ‖² ≈ 3.3·10⁶) the control term is ≈ 0.01
-      and differs between roll-outs by ≈ 10⁻⁴, under the acceleration term (≈ 0.01 ± 0.003) and far under
-      one finger of Φ (0.2): it breaks ties and never hides Φ;
-    - ``world`` ``randomized``: the only honest choice on a real robot; experiments pick ``true``.
+    - ``control_cost`` r = 1e-8 (``R = r I``): with the box DMP's weights (‖θ‖² ≈ 3.3·10⁶ over its 2 s
+      reach) the control term ``N dt ½ r ‖θ‖²`` is ≈ 0.033, and under this exploration it differs between
+      roll-outs by ≈ 4·10⁻⁴ (standard deviation), a quarter of the acceleration term's spread (≈ 1.4·10⁻³
+      around 0.012) and a five-hundredth of one finger of Φ (0.2): it orders roll-outs that tie on Φ and
+      never hides Φ (a larger r also pulls the weights towards zero, flattening the demonstrated descent);
+    - ``world`` ``randomized``: the one a real robot can learn in (``true`` is for experiments). Its
+      stopping test checks the noise-free policy on ``check_draws`` = 8 draws and asks for a grasp in
+      ``check_success`` = 75 % of them (one draw would stop on luck). Measured with a 3 cm position
+      uncertainty, learning there does not make the grasp more robust than the DMP decoded at the
+      perceived pose (which is centred in the uncertainty); with 1.5 cm the DMP alone passes the check.
     """
 
     algorithm: Algorithm = "pi2"
@@ -256,9 +301,11 @@ class GraspLearning:
     shape_angle_std: float = 0.01
     action_std: float = 0.005
     action_angle_std: float = 0.02
-    control_cost: float = 3e-9
+    control_cost: float = 1e-8
     h: float = 10.0
     bound_sigmas: float = 3.0
+    check_draws: int = 8
+    check_success: float = 0.75
     learner: LearnerSettings | None = None
 
     def __post_init__(self) -> None:
@@ -276,6 +323,16 @@ class GraspLearning:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"GraspLearning.{name} must be a non-negative finite number, got {value!r}")
+        if (
+            not isinstance(self.check_draws, int)
+            or isinstance(self.check_draws, bool)
+            or self.check_draws < 1
+        ):
+            raise ValueError(
+                f"GraspLearning.check_draws must be a positive integer, got {self.check_draws!r}"
+            )
+        if not (isinstance(self.check_success, int | float) and 0.0 < self.check_success <= 1.0):
+            raise ValueError(f"GraspLearning.check_success must be in (0, 1], got {self.check_success!r}")
         self.loop_settings()  # validates the rest (algorithm, counts, eNAC without goal learning)
 
     def loop_settings(self) -> LoopSettings:
@@ -403,7 +460,15 @@ def grasp_problem(
     bounds = grasp_goal_bounds(
         setup.target, decoded.goal, setup.perceived_pose, setup.uncertainty, sigmas=learning.bound_sigmas
     )
-    task = GraspTask(evaluator, setup.target, setup.timing, setup.world(learning.world), bounds=bounds)
+    task = GraspTask(
+        evaluator,
+        setup.target,
+        setup.timing,
+        setup.world(learning.world),
+        bounds=bounds,
+        check_draws=learning.check_draws,
+        check_success=learning.check_success,
+    )
     return GraspProblem(decoded, task, learning.loop_settings(), bounds)
 
 

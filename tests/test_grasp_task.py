@@ -233,3 +233,24 @@ def test_the_control_cost_breaks_ties_and_never_hides_a_finger(demo: Demo) -> No
     assert 0.002 < control.mean() < 0.05  # present …
     assert control.max() - control.min() < 0.2 / 10  # … its spread well under one finger of Φ …
     assert control.std() < accel.std()  # … and under the acceleration term's
+
+
+def test_the_randomized_world_checks_the_noise_free_policy_on_several_draws(
+    demo: Demo, evaluator: InProcessEvaluator
+) -> None:
+    """Row 0 (the loop's stopping test) against ``check_draws`` object poses; the others against one."""
+    learning = GraspLearning(world="randomized", check_draws=6, check_success=0.5)
+    problem = grasp_problem(demo.policy, _setup(demo, sigma=0.03), evaluator, learning)
+    times, reach = problem.dmp.rollout()
+    seeds = np.array([123, 456], dtype=np.int64)
+    result = problem.task.evaluate(times, np.stack([reach, reach]), seeds)
+    assert result.state_costs.shape == (2, times.size) and result.terminal_costs.shape == (2,)
+    draws = np.random.default_rng(123).integers(0, 2**32, size=6, dtype=np.int64)
+    alone, terms = problem.task.simulate(times, np.repeat(reach[None], 6, axis=0), draws)
+    rate = alone.success.mean()
+    assert 0.0 < rate < 1.0  # a 3 cm uncertainty: some draws grasp, some do not
+    assert result.metrics["success_rate"][0] == rate and result.success[0] == (rate >= 0.5)
+    assert result.terminal_costs[0] == pytest.approx(terms.terminal.mean())
+    assert result.metrics["fingers"][0] == pytest.approx(alone.fingers.mean())
+    single, _ = problem.task.simulate(times, reach[None], seeds[1:])
+    assert result.success[1] == single.success[0] and result.metrics["success_rate"][1] in (0.0, 1.0)
