@@ -17,6 +17,8 @@ from avatar_station.farm import (
     Evaluator,
     FarmClosedError,
     FarmConfig,
+    FarmError,
+    FarmHealth,
     InProcessEvaluator,
     ProcessFarm,
     open_evaluator,
@@ -133,6 +135,43 @@ def test_a_worker_that_raises_reports_to_the_caller_and_the_pool_lives_on(
     assert farm.pids == pids
     assert farm.evaluate("box", trajectories, demo.policy.dt, demo.timing, objects).fingers.shape == (4,)
     assert farm.health().ok
+
+
+def test_an_interrupted_batch_leaves_the_farm_consistent(
+    demo: Demo, farm: ProcessFarm, local: InProcessEvaluator
+) -> None:
+    """The caller gives up mid-batch (here: its hook raises); the late answers of that batch are dropped
+    and the next batch gets its own results. Health during a batch answers at once, without waiting."""
+    trajectories, objects = _batch(demo, 6, seed=5)
+    seen: list[FarmHealth] = []
+
+    class Interrupt(Exception):
+        pass
+
+    def interrupt(index: int, pid: int) -> None:
+        seen.append(farm.health())
+        raise Interrupt
+
+    farm.on_chunk_started = interrupt
+    try:
+        with pytest.raises(Interrupt):
+            farm.evaluate("box", trajectories[::-1], demo.policy.dt, demo.timing, objects[::-1])
+    finally:
+        farm.on_chunk_started = None
+    assert seen and any(w.busy for w in seen[0].workers)
+    reference = local.evaluate("box", trajectories, demo.policy.dt, demo.timing, objects)
+    _assert_identical(farm.evaluate("box", trajectories, demo.policy.dt, demo.timing, objects), reference)
+
+
+def test_a_chunk_that_keeps_killing_workers_fails_the_batch(demo: Demo) -> None:
+    """Here every worker overruns a tiny chunk timeout and is killed; after ``max_attempts`` the batch
+    fails with FarmError, and the farm (its workers replaced) still serves what it can."""
+    trajectories, objects = _batch(demo, 2)
+    with ProcessFarm(FarmConfig(workers=1, chunk_timeout=0.02, max_attempts=2)) as slow:
+        with pytest.raises(FarmError, match="lost with 2 workers"):
+            slow.evaluate("box", trajectories, demo.policy.dt, demo.timing, objects)
+        health = slow.health()
+        assert health.ok and health.restarts == 2
 
 
 @pytest.mark.parametrize("backend", ["local", "farm"])
