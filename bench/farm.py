@@ -1,13 +1,13 @@
 """Robot-farm throughput: grasp roll-outs per second in process and on 1 and 2 spawned workers, and a
 whole PI² learning run on the farm.
 
-Run: ``python bench/farm.py`` (part of ``make bench``). Four-second roll-outs (the 2 s DMP reach of the
-scripted box demonstration, then close, hold, lift, hold) in the floating-hand scene holding only the box,
-the box up to 3 cm off in each roll-out (a mix of grasps and misses, as during learning). Batches of 8 (a
-learning update: the noise-free policy and 7 roll-outs) and 32; each rate is the median of ``--repeats``
-batches after a warm-up batch. Targets (issue "learning"): 2 workers ≥ 1.7× one worker; one worker within
-10 % of in-process; a 100-update × 7-roll-out PI² run on 2 workers under 60 s (the task is told never to
-succeed, so every update runs).
+Run: ``python bench/farm.py``. Four-second roll-outs (the 2 s DMP reach of the scripted box demonstration,
+then close, hold, lift, hold) in the floating-hand scene holding only the box, the box up to 3 cm off in
+each roll-out (a mix of grasps and misses, as during learning). Batches of 8 (a learning update: the
+noise-free policy and 7 roll-outs) and 32; each rate is the median of ``--repeats`` batches after a warm-up
+batch. Targets (issue "learning"): 2 workers ≥ 1.7× one worker; one worker within 10 % of in-process; a
+100-update × 7-roll-out PI² run on 2 workers under 60 s (the task is told never to succeed, so every
+update runs). The machine's load average is printed before and after: other work on it skews the rates.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from avatar_station.grasp_task import (
     PerceptionUncertainty,
     grasp_problem,
 )
-from avatar_station.learning import LearningLoop, TaskResult
+from avatar_station.learning import GoalBounds, LearningLoop, TaskResult
 from common import dmp
 from common.operator import scripted_demo, split_demo
 from common.scene import DEFAULT_HAND_POSE, OBJECTS
@@ -104,7 +104,7 @@ class NeverSucceeds:
     def __init__(self, inner: GraspTask) -> None:
         self.inner = inner
 
-    def goal_bounds(self):  # type: ignore[no-untyped-def]
+    def goal_bounds(self) -> GoalBounds | None:
         return self.inner.goal_bounds()
 
     def evaluate(
