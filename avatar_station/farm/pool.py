@@ -33,7 +33,9 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection, wait
+from multiprocessing.context import SpawnContext
 from multiprocessing.process import BaseProcess
+from typing import Any, Final
 
 from numpy.typing import ArrayLike
 
@@ -54,7 +56,7 @@ from common.sim import GraspResult, GraspTiming
 
 logger = logging.getLogger(__name__)
 
-START_METHOD = "spawn"
+START_METHOD: Final = "spawn"
 STOP_GRACE = 5.0  # seconds a stopping worker gets before it is killed
 HEALTH_TIMEOUT = 10.0
 
@@ -120,7 +122,7 @@ class ProcessFarm:
         if self.config.workers < 1:
             raise ValueError("a ProcessFarm needs at least one worker (use InProcessEvaluator for none)")
         self.on_chunk_started = on_chunk_started
-        self._ctx = multiprocessing.get_context(START_METHOD)
+        self._ctx: SpawnContext = multiprocessing.get_context(START_METHOD)
         self._slots = [_Slot(i, self.config.seed + i) for i in range(self.config.workers)]
         self._lock = threading.Lock()
         self._ids = itertools.count()
@@ -346,7 +348,7 @@ class ProcessFarm:
         if until is not None:
             deadlines.append(until)
         timeout = None if not deadlines else max(min(deadlines) - time.monotonic(), 0.0)
-        owners: dict[object, _Slot] = {}
+        owners: dict[Any, _Slot] = {}  # pipes and process sentinels
         for s in live:
             assert s.conn is not None and s.process is not None
             owners[s.conn] = s
