@@ -21,7 +21,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeVar
 
 from avatar_station.api import create_app
 from avatar_station.config import AvatarConfig
@@ -45,6 +45,7 @@ from common.service import HttpServer
 from common.transport import Received, Transport
 
 log = logging.getLogger(__name__)
+M = TypeVar("M", JobCancel, ResultAck, Heartbeat)
 
 
 class AvatarDaemon:
@@ -238,32 +239,47 @@ class AvatarDaemon:
         self.publish_job(rec)
 
     def _on_cancel(self, item: Received) -> None:
-        try:
-            msg = codec.decode(item.payload, expect=JobCancel, max_size=self.config.max_message_size)
-        except codec.WireError as exc:
-            self.store.record_rejection(None, str(exc.reason), f"JobCancel: {exc.message}", item.size)
-            return
-        self.cancel(msg.job_id, msg.reason or "cancelled by the operator")
+        msg = self._decode_uplink(item, JobCancel)
+        if msg is not None:
+            self.cancel(msg.job_id, msg.reason or "cancelled by the operator")
 
     def _on_result_ack(self, item: Received) -> None:
-        try:
-            msg = codec.decode(item.payload, expect=ResultAck, max_size=self.config.max_message_size)
-        except codec.WireError as exc:
-            self.store.record_rejection(None, str(exc.reason), f"ResultAck: {exc.message}", item.size)
+        msg = self._decode_uplink(item, ResultAck)
+        if msg is None:
             return
         self.store.acknowledge_result(msg.job_id)
         with self._lock:
             self.results.acknowledge(msg.job_id)
 
     def _on_heartbeat(self, item: Received) -> None:
-        try:
-            msg = codec.decode(item.payload, expect=Heartbeat, max_size=self.config.max_message_size)
-        except codec.WireError as exc:
-            self.store.record_rejection(None, str(exc.reason), f"Heartbeat: {exc.message}", item.size)
+        msg = self._decode_uplink(item, Heartbeat)
+        if msg is None:
             return
         with self._lock:
             self.counters["heartbeats_received"] += 1
             self.peer.heard(self.clock(), msg.seq, msg.sent_at)
+
+    def _decode_uplink(self, item: Received, cls: type[M]) -> M | None:
+        """A cancel, result acknowledgement or heartbeat that decodes and names the job (or site) its key
+        names; anything else is recorded as a rejection (``bad_key``, the codec's reason, or
+        ``id_mismatch``) and gives ``None``."""
+        name = cls.__name__
+        try:
+            link = keys.parse(item.key)
+        except keys.BadKey as exc:
+            self.store.record_rejection(None, "bad_key", f"{name}: {exc}", item.size)
+            return None
+        try:
+            msg = codec.decode(item.payload, expect=cls, max_size=self.config.max_message_size)
+        except codec.WireError as exc:
+            self.store.record_rejection(link.job_id, str(exc.reason), f"{name}: {exc.message}", item.size)
+            return None
+        named = msg.sender if isinstance(msg, Heartbeat) else getattr(msg, "job_id", None)
+        if named != (link.site if isinstance(msg, Heartbeat) else link.job_id):
+            detail = f"{name}: the message names {named!r}, its key {item.key!r}"
+            self.store.record_rejection(link.job_id, "id_mismatch", detail, item.size)
+            return None
+        return msg
 
     # ------------------------------------------------------------------ downlink
     def _publish(self, key: str, message: Any) -> None:

@@ -49,6 +49,10 @@ MAX_DURATION: Final = 600.0
 """Longest movement a DMP may describe, seconds."""
 MAX_STEPS: Final = 200_000
 """Most roll-out steps (duration / dt) a DMP may ask for: bounds the avatar's work per roll-out."""
+MAX_BASIS_STEPS: Final = 5_000_000
+"""Most roll-out steps times basis functions: a roll-out holds a ``(K, steps)`` float64 basis (about 23
+bytes per entry at its peak), so without it K = 500 at 200,000 steps would make one 24 KB message cost the
+avatar over 2 GB and 10 s at intake."""
 MAX_TEXT: Final = 2000
 MAX_ENTRIES: Final = 256
 
@@ -225,6 +229,12 @@ class DmpSpec(WireModel):
                 "value_error",
                 "duration / dt = {n:.0f} roll-out steps, more than the {max} allowed",
                 {"n": self.duration / self.dt, "max": MAX_STEPS},
+            )
+        if self.duration / self.dt * self.n_basis > MAX_BASIS_STEPS:
+            raise PydanticCustomError(
+                "value_error",
+                "duration / dt × basis functions = {n:.0f}, more than the {max} allowed",
+                {"n": self.duration / self.dt * self.n_basis, "max": MAX_BASIS_STEPS},
             )
         return self
 
