@@ -1,6 +1,7 @@
 """The first end-to-end demo: demonstrate a grasp, encode it as DMPs, move the object, decode, simulate.
 
-``python -m avatar_station.demo [--object box|cylinder|cube] [--shift DX DY] [--render FILE.png] [--json]``
+``python -m avatar_station.demo [--object box|cylinder|cube] [--shift DX DY] [--scene floating|arm]
+[--render FILE.png] [--json]``
 
 1. The scripted operator demonstrates a top grasp of the object at its default pose (the input station's
    local model).
@@ -9,6 +10,8 @@
    (the demonstrated goal re-expressed in the object's new frame), or without it (``--no-transform``).
 4. The decoded trajectory is simulated in the world where the object now stands, and the outcome (fingers
    in contact, lift, table force, cost) is printed; ``--json`` prints exactly one JSON object instead.
+   ``--scene arm`` puts the hand on the 7-DoF arm (:mod:`common.arm`), which follows the trajectory by
+   inverse kinematics and reports its residual; the default is the floating hand.
 5. ``--render FILE.png`` saves an offscreen picture of the final grasp (``MUJOCO_GL=egl`` on a headless
    machine; it is the default here when unset).
 
@@ -39,7 +42,7 @@ from numpy.typing import ArrayLike, NDArray
 from common import dmp
 from common.cost import CostTerms, rollout_cost
 from common.operator import scripted_demo, split_demo
-from common.scene import FINGERS, OBJECT_KINDS, Scene, build_scene, resolve_object
+from common.scene import FINGERS, OBJECT_KINDS, SCENE_KINDS, Scene, build_scene, resolve_object
 from common.sim import Episode, GraspResult, GraspSimulator, GraspTiming, build_episode, evaluate
 
 log = logging.getLogger(__name__)
@@ -91,6 +94,8 @@ class DemoOutcome:
             "object_pose": _rounded(self.object_pose),
             "goal": _rounded(self.goal),
             "render": None if self.render is None else str(self.render),
+            "scene": "floating" if r.ik_error is None else "arm",
+            **_ik_json(r),
         }
 
 
@@ -105,12 +110,13 @@ class Demonstrated:
     demo_pose: Array
 
 
-def demonstrate(target: str = "box") -> Demonstrated:
-    """The scripted operator grasps ``target`` at its default pose; the reach is encoded as DMPs."""
-    scene = build_scene(target)
-    demo_pose = scene.target_pose
-    reach, timing = split_demo(scripted_demo(scene.target, demo_pose))
-    return Demonstrated(scene, dmp.fit(reach.times, reach.poses), timing, demo_pose)
+def demonstrate(target: str = "box", scene: str = "floating") -> Demonstrated:
+    """The scripted operator grasps ``target`` at its default pose; the reach is encoded as DMPs. ``scene``
+    is the kind of world the demonstration is then executed in (``"floating"`` or ``"arm"``)."""
+    world = build_scene(target, scene=scene)
+    demo_pose = world.target_pose
+    reach, timing = split_demo(scripted_demo(world.target, demo_pose))
+    return Demonstrated(world, dmp.fit(reach.times, reach.poses), timing, demo_pose)
 
 
 def decode(demo: Demonstrated, object_pose: ArrayLike, *, transform: bool = True) -> Array:
@@ -126,17 +132,19 @@ def run_demo(
     *,
     transform: bool = True,
     render: str | Path | None = None,
+    scene: str = "floating",
 ) -> DemoOutcome:
-    """Demonstrate, encode, shift the object by ``shift`` (x, y metres), decode, simulate (and render)."""
+    """Demonstrate, encode, shift the object by ``shift`` (x, y metres), decode, simulate (and render) in
+    the floating-hand or the arm ``scene``."""
     dx, dy = _check_shift(shift)
-    demo = demonstrate(resolve_object(target))
-    scene, policy = demo.scene, demo.policy
+    demo = demonstrate(resolve_object(target), scene)
+    world, policy = demo.scene, demo.policy
     object_pose = demo.demo_pose + np.array([dx, dy, 0.0, 0.0, 0.0, 0.0])
     trajectory = decode(demo, object_pose, transform=transform)
-    episode = build_episode(scene, trajectory[None], policy.dt, demo.timing, object_pose[None])
-    with GraspSimulator(scene) as simulator:
+    episode = build_episode(world, trajectory[None], policy.dt, demo.timing, object_pose[None])
+    with GraspSimulator(world) as simulator:
         sensordata, states = simulator.rollout(episode, with_states=render is not None)
-    result = evaluate(scene, sensordata, episode.close_step)
+    result = evaluate(world, sensordata, episode.close_step, ik=episode.ik)
     cost = rollout_cost(
         trajectory[None],
         policy.dt,
@@ -148,10 +156,10 @@ def run_demo(
     path = None
     if render is not None:
         assert states is not None
-        path = render_final(scene, episode, states[0, -1], Path(render))
+        path = render_final(world, episode, states[0, -1], Path(render))
     goal = policy.retarget(demo.demo_pose, object_pose)[1] if transform else policy.goal.copy()
     return DemoOutcome(
-        scene.target, (dx, dy), transform, demo.demo_pose, object_pose, goal, result, cost, path
+        world.target, (dx, dy), transform, demo.demo_pose, object_pose, goal, result, cost, path
     )
 
 
@@ -160,12 +168,7 @@ def render_final(scene: Scene, episode: Episode, state: Array, path: Path) -> Pa
     model = scene.model
     data = mujoco.MjData(model)
     mujoco.mj_setState(model, data, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
-    mujoco.mj_setState(
-        model,
-        data,
-        episode.control[0, -1],
-        mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_MOCAP_POS | mujoco.mjtState.mjSTATE_MOCAP_QUAT,
-    )
+    mujoco.mj_setState(model, data, episode.control[0, -1], episode.control_spec)
     mujoco.mj_forward(model, data)
     camera = mujoco.MjvCamera()
     camera.lookat[:] = data.xpos[scene.object_body_id]
@@ -183,7 +186,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
-        outcome = run_demo(args.object, args.shift, transform=not args.no_transform, render=args.render)
+        outcome = run_demo(
+            args.object, args.shift, transform=not args.no_transform, render=args.render, scene=args.scene
+        )
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -209,6 +214,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--no-transform", action="store_true", help="decode without moving the goal with the object"
     )
+    p.add_argument(
+        "--scene",
+        default="floating",
+        choices=SCENE_KINDS,
+        help="the floating hand (default) or the hand on the 7-DoF arm",
+    )
     p.add_argument("--render", metavar="FILE.png", help="save a picture of the final grasp")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
     return p
@@ -227,6 +238,12 @@ def _summary(o: DemoOutcome) -> str:
         f"cost          {c.total[0]:.4f} (fingers {c.fingers[0]:.2f}, table {c.table[0]:.3f}, "
         f"acceleration {c.accel[0]:.4f}, control {c.control[0]:.4f})",
     ]
+    if r.ik_error is not None and r.ik_grasp_error is not None and r.joint_margin is not None:
+        lines.append(
+            f"arm           IK residual {100 * r.ik_error[0]:.2f} cm at most "
+            f"({100 * r.ik_grasp_error[0]:.2f} cm from the grasp on), "
+            f"joints at least {np.degrees(r.joint_margin[0]):.1f}° from their limits"
+        )
     if o.render is not None:
         lines.append(f"picture       {o.render}")
     return "\n".join(lines)
@@ -239,6 +256,17 @@ def _check_shift(shift: Sequence[float]) -> tuple[float, float]:
     if np.any(np.abs(s) > 0.6):
         raise ValueError(f"shift {tuple(s)} would move the object off the table (|DX|, |DY| ≤ 0.6 m)")
     return float(s[0]), float(s[1])
+
+
+def _ik_json(r: GraspResult) -> dict[str, float]:
+    """The arm's inverse-kinematics fields of the first roll-out (none for the floating hand)."""
+    fields = {
+        "ik_error": r.ik_error,
+        "ik_rot_error": r.ik_rot_error,
+        "ik_grasp_error": r.ik_grasp_error,
+        "joint_margin": r.joint_margin,
+    }
+    return {k: round(float(v[0]), 5) for k, v in fields.items() if v is not None}
 
 
 def _rounded(a: Array) -> list[float]:

@@ -26,6 +26,15 @@ tendon under a position servo (underactuated, adaptive closing: when a phalanx i
 curling). The thumb's distal phalanx carries a flat pad (a thin capsule alone misses at small sideways
 errors). Closing is commanded by one grip channel in ``[0, 1]`` (see :meth:`Scene.grip_to_ctrl`).
 
+The arm scene
+-------------
+``build_scene(..., scene="arm")`` puts the same hand on the flange of a 7-DoF arm with the KUKA iiwa 14's
+kinematics, joint limits and joint speed limits (:mod:`common.arm`, which also says where it stands and
+why). The hand's root body is then a child of the arm's last link, the tool point convention is the same,
+there is no mocap body and no weld (``mocap_id`` and ``hand_qpos_adr`` are −1), and ``ctrl`` holds the
+hand's five channels followed by the seven joint servos. ``Scene.arm`` describes the arm (``None`` in the
+floating scene). The hand–table and hand–object force sensors watch the whole arm (its links included).
+
 Sensors (all native, read from ``sensordata``): per finger a contact sensor (the finger's subtree against
 the target object's geom, ``found`` = number of contacts), the net hand–table and net hand–object contact
 forces (world frame; a squeeze cancels in the latter, a push does not), and frame sensors on the target
@@ -53,6 +62,7 @@ import mujoco
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from common import arm as arm_module
 from common import frames
 
 Array = NDArray[np.float64]
@@ -61,6 +71,7 @@ IntArray = NDArray[np.int64]
 TIMESTEP = 0.002
 FINGERS = ("thumb", "index", "middle", "ring", "little")
 OBJECT_KINDS = ("box", "cylinder", "cube")
+SCENE_KINDS = ("floating", "arm")
 HAND_BODY = "hand"
 MOCAP_BODY = "hand_target"
 TABLE_GEOM = "table"
@@ -190,6 +201,12 @@ class Scene:
     hand_pos_adr: int
     fingers: tuple[str, ...] = FINGERS
     rest_heights: Mapping[str, float] = field(default_factory=dict)
+    arm: arm_module.ArmModel | None = None
+
+    @property
+    def kind(self) -> str:
+        """``"floating"`` (the hand follows a mocap body) or ``"arm"`` (the hand is carried by the arm)."""
+        return "floating" if self.arm is None else "arm"
 
     @property
     def target_spec(self) -> ObjectSpec:
@@ -217,9 +234,10 @@ class Scene:
         return int(mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_FULLPHYSICS))
 
     def grip_to_ctrl(self, grip: ArrayLike) -> Array:
-        """Actuator controls ``(..., nu)`` for a grip command ``(...)`` in [0, 1] (0 open, 1 closed)."""
+        """The hand's actuator controls ``(..., 5)`` for a grip command ``(...)`` in [0, 1] (0 open, 1
+        closed): all of ``ctrl`` in the floating scene, its first five channels in the arm scene."""
         g = np.clip(np.asarray(grip, dtype=float), 0.0, 1.0)
-        return np.repeat(g[..., None], self.nu, axis=-1) * (GRIP_CLOSED - GRIP_OPEN) + GRIP_OPEN
+        return np.repeat(g[..., None], len(FINGERS), axis=-1) * (GRIP_CLOSED - GRIP_OPEN) + GRIP_OPEN
 
     def initial_state(
         self, hand_pose: ArrayLike | None = None, object_pose: ArrayLike | None = None
@@ -229,39 +247,68 @@ class Scene:
 
         The mocap target is not part of a MuJoCo state: whoever steps the model commands it (the
         simulator does so at every step, starting at the trajectory's first pose, where the hand is).
+        In the arm scene the arm takes the inverse-kinematics configuration of ``hand_pose``.
         """
         hand = DEFAULT_HAND_POSE if hand_pose is None else _check_pose("hand_pose", hand_pose)
         obj = None if object_pose is None else _check_pose("object_pose", object_pose)
         return self.initial_states(hand[None], None if obj is None else obj[None])[0]
 
-    def initial_states(self, hand_poses: ArrayLike, object_poses: ArrayLike | None = None) -> Array:
-        """Initial states ``(B, nstate)`` for hand poses ``(B, 6)`` and optional target poses ``(B, 6)``."""
+    def initial_states(
+        self,
+        hand_poses: ArrayLike,
+        object_poses: ArrayLike | None = None,
+        arm_qpos: ArrayLike | None = None,
+    ) -> Array:
+        """Initial states ``(B, nstate)`` for hand poses ``(B, 6)`` and optional target poses ``(B, 6)``.
+
+        In the arm scene ``arm_qpos`` ``(B, 7)`` gives the arm's joints directly (the simulator passes the
+        first sample of its joint trajectory); without it they come from the inverse kinematics of the hand
+        poses (the nearest configuration when a pose is out of reach).
+        """
         hands = _check_poses("hand_poses", hand_poses)
         b = hands.shape[0]
         objs = None if object_poses is None else _check_poses("object_poses", object_poses, b)
+        joints = None if self.arm is None else self._arm_qpos(hands, arm_qpos)
         data = mujoco.MjData(self.model)
         spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
         out = np.empty((b, self.nstate))
         for i in range(b):
             mujoco.mj_resetData(self.model, data)
-            _set_free_pose(data, self.hand_qpos_adr, hands[i])
+            if joints is None:
+                _set_free_pose(data, self.hand_qpos_adr, hands[i])
+            else:
+                assert self.arm is not None
+                data.qpos[self.arm.qpos_adr] = joints[i]
             if objs is not None:
                 _set_free_pose(data, self.object_qpos_adr, objs[i])
             mujoco.mj_getState(self.model, data, out[i], spec)
         return out
+
+    def _arm_qpos(self, hands: Array, arm_qpos: ArrayLike | None) -> Array:
+        assert self.arm is not None
+        if arm_qpos is None:
+            return self.arm.solve(hands[:, None, :], TIMESTEP).q[:, 0]
+        q = np.asarray(arm_qpos, dtype=float)
+        if q.shape != (hands.shape[0], arm_module.NDOF) or not np.all(np.isfinite(q)):
+            raise ValueError(f"arm_qpos must be finite with shape ({hands.shape[0]}, 7), got {q.shape}")
+        return q
 
 
 def build_scene(
     target: str = "box",
     object_poses: Mapping[str, ArrayLike] | None = None,
     objects: Sequence[str] | None = None,
+    scene: str = "floating",
 ) -> Scene:
     """Build and compile the grasp scene.
 
     ``target`` is the object the fingers' contact sensors watch (a name or a kind, see
     :func:`resolve_object`); ``object_poses`` overrides default poses by name (or kind); ``objects``
-    selects which task objects exist (default all five; the target is always included).
+    selects which task objects exist (default all five; the target is always included); ``scene`` is
+    ``"floating"`` (the hand on a mocap body) or ``"arm"`` (the hand on the 7-DoF arm, :mod:`common.arm`).
     """
+    if scene not in SCENE_KINDS:
+        raise ValueError(f"unknown scene {scene!r}; expected one of {list(SCENE_KINDS)}")
     name = resolve_object(target)
     names = tuple(OBJECTS) if objects is None else tuple(dict.fromkeys(resolve_object(o) for o in objects))
     if name not in names:
@@ -272,13 +319,15 @@ def build_scene(
         if obj not in poses:
             raise ValueError(f"object_poses names {key!r}, which is not in this scene's objects {names}")
         poses[obj] = _check_pose(f"object_poses[{key!r}]", pose)
-    spec = _make_spec(name, names, poses)
+    spec = _make_spec(name, names, poses, scene)
     model = spec.compile()
-    return _describe(model, name, names, poses)
+    return _describe(model, name, names, poses, scene)
 
 
 # ---------------------------------------------------------------------------------------------- building
-def _make_spec(target: str, names: tuple[str, ...], poses: Mapping[str, Array]) -> mujoco.MjSpec:
+def _make_spec(
+    target: str, names: tuple[str, ...], poses: Mapping[str, Array], kind: str = "floating"
+) -> mujoco.MjSpec:
     spec = mujoco.MjSpec()
     spec.modelname = "mmt_grasp"
     spec.compiler.degree = False
@@ -287,8 +336,11 @@ def _make_spec(target: str, names: tuple[str, ...], poses: Mapping[str, Array]) 
     _add_table(spec)
     for n in names:
         _add_object(spec, OBJECTS[n], poses[n])
-    _add_hand(spec)
-    _add_sensors(spec, target)
+    if kind == "arm":
+        _add_arm_hand(spec)
+    else:
+        _add_hand(spec)
+    _add_sensors(spec, target, kind)
     return spec
 
 
@@ -358,6 +410,29 @@ def _add_hand(spec: mujoco.MjSpec) -> None:
     spec.worldbody.add_body(name=MOCAP_BODY, mocap=True, pos=pose[:3], quat=quat)
     hand = spec.worldbody.add_body(name=HAND_BODY, pos=pose[:3], quat=quat, gravcomp=1.0)
     hand.add_freejoint(name=f"{HAND_BODY}_free")
+    _build_hand(spec, hand)
+    eq = spec.add_equality(
+        name="hand_weld",
+        type=mujoco.mjtEq.mjEQ_WELD,
+        objtype=mujoco.mjtObj.mjOBJ_BODY,
+        name1=HAND_BODY,
+        name2=MOCAP_BODY,
+    )
+    eq.data = np.array([0, 0, 0, 0, 0, 0, 1, 0, 0, 0, 1, 0], dtype=float)
+    eq.solref = [0.02, 1.0]
+
+
+def _add_arm_hand(spec: mujoco.MjSpec) -> None:
+    """The arm (:func:`common.arm.add_arm`) with the hand on its flange, then the arm's servos."""
+    link7 = arm_module.add_arm(spec, contype=_HAND_CONTYPE, conaffinity=_HAND_CONAFFINITY)
+    pos, quat = arm_module.tool_mount()
+    hand = link7.add_body(name=HAND_BODY, pos=pos, quat=quat, gravcomp=1.0)
+    _build_hand(spec, hand)
+    arm_module.add_servos(spec)
+
+
+def _build_hand(spec: mujoco.MjSpec, hand: mujoco.MjsBody) -> None:
+    """The hand's tool site, palm, wrist stand-in and fingers on its root body ``hand``."""
     hand.add_site(name="tool", size=[0.004, 0.0, 0.0], rgba=[1.0, 0.0, 0.0, 0.6])
     _hand_geom(
         hand,
@@ -379,15 +454,6 @@ def _add_hand(spec: mujoco.MjSpec) -> None:
     for i, x in enumerate(FINGER_X):
         _add_finger(spec, hand, FINGERS[i + 1], np.array([x, FINGER_ROW_Y, base_z]), side=+1.0)
     _add_finger(spec, hand, "thumb", np.array([0.0, -FINGER_ROW_Y, base_z]), side=-1.0)
-    eq = spec.add_equality(
-        name="hand_weld",
-        type=mujoco.mjtEq.mjEQ_WELD,
-        objtype=mujoco.mjtObj.mjOBJ_BODY,
-        name1=HAND_BODY,
-        name2=MOCAP_BODY,
-    )
-    eq.data = np.array([0, 0, 0, 0, 0, 0, 1, 0, 0, 0, 1, 0], dtype=float)
-    eq.solref = [0.02, 1.0]
 
 
 def _add_finger(spec: mujoco.MjSpec, hand: mujoco.MjsBody, finger: str, base: Array, side: float) -> None:
@@ -473,9 +539,10 @@ def _hand_geom(body: mujoco.MjsBody, name: str, gtype: mujoco.mjtGeom, **kw: obj
     )
 
 
-def _add_sensors(spec: mujoco.MjSpec, target: str) -> None:
+def _add_sensors(spec: mujoco.MjSpec, target: str, kind: str = "floating") -> None:
     found = 1  # contact data bit "found": the number of matching contacts
     force = 2
+    robot = arm_module.LINKS[0] if kind == "arm" else HAND_BODY  # subtree: the arm carries the hand
     for finger in FINGERS:
         spec.add_sensor(
             name=f"{finger}_contact",
@@ -490,7 +557,7 @@ def _add_sensors(spec: mujoco.MjSpec, target: str) -> None:
         name="table_force",
         type=mujoco.mjtSensor.mjSENS_CONTACT,
         objtype=mujoco.mjtObj.mjOBJ_XBODY,
-        objname=HAND_BODY,
+        objname=robot,
         reftype=mujoco.mjtObj.mjOBJ_GEOM,
         refname=TABLE_GEOM,
         intprm=[force, 3, 1],
@@ -499,7 +566,7 @@ def _add_sensors(spec: mujoco.MjSpec, target: str) -> None:
         name="object_force",
         type=mujoco.mjtSensor.mjSENS_CONTACT,
         objtype=mujoco.mjtObj.mjOBJ_XBODY,
-        objname=HAND_BODY,
+        objname=robot,
         reftype=mujoco.mjtObj.mjOBJ_GEOM,
         refname=f"{target}_geom",
         intprm=[force, 3, 1],
@@ -518,7 +585,11 @@ def _add_sensors(spec: mujoco.MjSpec, target: str) -> None:
 
 
 def _describe(
-    model: mujoco.MjModel, target: str, names: tuple[str, ...], poses: Mapping[str, Array]
+    model: mujoco.MjModel,
+    target: str,
+    names: tuple[str, ...],
+    poses: Mapping[str, Array],
+    kind: str = "floating",
 ) -> Scene:
     def find(kind: mujoco.mjtObj, n: str) -> int:
         i = int(mujoco.mj_name2id(model, kind, n))
@@ -538,14 +609,15 @@ def _describe(
     def sadr(n: str) -> int:
         return int(model.sensor_adr[find(mujoco.mjtObj.mjOBJ_SENSOR, n)])
 
+    floating = kind == "floating"
     return Scene(
         model=model,
         target=target,
         objects=names,
         object_poses={n: np.array(p, dtype=float) for n, p in poses.items()},
-        mocap_id=int(model.body_mocapid[body(MOCAP_BODY)]),
+        mocap_id=int(model.body_mocapid[body(MOCAP_BODY)]) if floating else -1,
         hand_body_id=body(HAND_BODY),
-        hand_qpos_adr=qadr(f"{HAND_BODY}_free"),
+        hand_qpos_adr=qadr(f"{HAND_BODY}_free") if floating else -1,
         object_body_ids={n: body(n) for n in names},
         object_joint_ids={n: joint(f"{n}_free") for n in names},
         object_qpos_adrs={n: qadr(f"{n}_free") for n in names},
@@ -556,6 +628,9 @@ def _describe(
         object_quat_adr=sadr("object_quat"),
         hand_pos_adr=sadr("hand_pos"),
         rest_heights={n: OBJECTS[n].rest_height for n in names},
+        arm=None
+        if floating
+        else arm_module.ArmModel.from_model(model, arm_module.ArmKinematics.iiwa14(), arm_module.HOME),
     )
 
 

@@ -7,6 +7,12 @@ control sequence (grip → actuator controls, and the mocap pose) is precomputed
 ``MjData`` per thread. Contacts are counted by the scene's contact sensors inside MuJoCo; Python only
 reduces the recorded ``sensordata`` with array operations.
 
+In the arm scene (``build_scene(..., scene="arm")``) the same commanded tool-point motion goes through the
+arm's inverse kinematics first (:mod:`common.arm`: the whole trajectory, before the roll-out, every
+``IK_STRIDE`` physics steps with the joints interpolated in between), and the roll-out replays the hand's
+and the joint servos' controls with ``control_spec = CTRL``. A pose the arm cannot take is not an error:
+the arm goes where it can and the grasp fails in the simulation, with the residual reported.
+
 :func:`simulate_reference` runs the same inputs through a plain Python ``mj_step`` loop; the native path
 must equal it exactly (tests check this).
 
@@ -20,7 +26,13 @@ Outcome (:class:`GraspResult`, one entry per roll-out):
 - ``max_object_force``: the largest net hand–object force (reported, not judged: a fingertip that lands on
   the object's edge during the descent can briefly exceed 100 N and still end in a good grasp);
 - ``success``: lifted by at least ``LIFT_SUCCESS``, held by the thumb and at least one finger at the end,
-  and ``max_table_force ≤ TABLE_FORCE_LIMIT`` (physically valid grasps only).
+  and ``max_table_force ≤ TABLE_FORCE_LIMIT`` (physically valid grasps only);
+- arm scene only (``None`` in the floating scene): ``ik_error``/``ik_rot_error``, the largest position
+  (m) and rotation (rad) residual of the inverse kinematics over the commanded motion (the joint speed
+  limits make a fast reach lag, so this can be large in a grasp that still succeeds); ``ik_grasp_error``,
+  the largest position residual from the grasp pose on (large: the grasp itself is out of reach);
+  ``joint_margin``, the closest any joint came to the end of its range (rad). In the arm scene the
+  table and object forces are those of the whole arm (links and hand).
 
 A roll-out that diverges (MuJoCo warns and resets the data) keeps its last outputs for the remaining
 steps, natively and in the reference alike.
@@ -38,6 +50,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from common import frames
+from common.arm import IkReport
 from common.cost import TABLE_FORCE_LIMIT
 from common.scene import FINGERS, TIMESTEP, Scene, build_scene
 
@@ -48,6 +61,8 @@ BoolArray = NDArray[np.bool_]
 CONTROL_SPEC = int(
     mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_MOCAP_POS | mujoco.mjtState.mjSTATE_MOCAP_QUAT
 )
+ARM_CONTROL_SPEC = int(mujoco.mjtState.mjSTATE_CTRL)  # the arm scene: hand and joint servo controls only
+IK_STRIDE = 10  # the arm's inverse kinematics solves every 10th physics step (20 ms), joints interpolated
 LIFT_SUCCESS = 0.03
 # TABLE_FORCE_LIMIT (common.cost, 25 N): a grasp that presses the hand into the table harder is not valid.
 # The scripted grasps do not touch the table at all; a goal driven 2 cm into it exceeds the limit (tests).
@@ -100,6 +115,10 @@ class GraspResult:
     success: BoolArray
     object_start: Array
     object_end: Array
+    ik_error: Array | None = None
+    ik_rot_error: Array | None = None
+    joint_margin: Array | None = None
+    ik_grasp_error: Array | None = None
 
     def __len__(self) -> int:
         return int(self.fingers.shape[0])
@@ -115,18 +134,30 @@ class GraspResult:
             "displacement": float(self.displacement[i]),
             "max_table_force": float(self.max_table_force[i]),
             "max_object_force": float(self.max_object_force[i]),
+            **self._ik_row(i),
         }
+
+    def _ik_row(self, i: int) -> dict[str, float]:
+        names = ("ik_error", "ik_rot_error", "joint_margin", "ik_grasp_error")
+        values = [getattr(self, n) for n in names]
+        return {n: float(v[i]) for n, v in zip(names, values, strict=True) if v is not None}
 
 
 @dataclass(frozen=True)
 class Episode:
     """The precomputed inputs of a batch: initial states ``(B, nstate)`` and per-step controls
-    ``(B, nstep, 12)`` (actuator controls, mocap position, mocap quaternion), and the first step of the
-    closing phase."""
+    ``(B, nstep, 12)`` in the layout ``control_spec`` names, and the first step of the closing phase.
+
+    Floating scene: the hand's actuator controls, the mocap position and quaternion. Arm scene: the hand's
+    actuator controls and the seven joint servo controls (``control_spec`` = CTRL), with ``ik`` the
+    inverse kinematics' per-roll-out residuals.
+    """
 
     initial_state: Array
     control: Array
     close_step: int
+    control_spec: int = CONTROL_SPEC
+    ik: IkReport | None = None
 
     @property
     def nstep(self) -> int:
@@ -150,6 +181,8 @@ def build_episode(
     traj = _check_trajectories(trajectories)
     b = traj.shape[0]
     poses, grips, n_reach = commanded_poses(traj, dt, timing, float(scene.model.opt.timestep))
+    if scene.arm is not None:
+        return _arm_episode(scene, traj, poses, grips, n_reach, object_poses)
     control = np.empty((b, poses.shape[1], scene.nu + 7))
     control[:, :, : scene.nu] = scene.grip_to_ctrl(grips)[None]
     control[:, :, scene.nu : scene.nu + 3] = poses[:, :, :3]
@@ -157,6 +190,38 @@ def build_episode(
     objs = None if object_poses is None else _check_object_poses(object_poses, b)
     state0 = scene.initial_states(traj[:, 0, :], objs)
     return Episode(initial_state=state0, control=control, close_step=n_reach)
+
+
+def _arm_episode(
+    scene: Scene,
+    traj: Array,
+    poses: Array,
+    grips: Array,
+    n_reach: int,
+    object_poses: ArrayLike | None,
+) -> Episode:
+    """The arm scene's episode: the commanded tool poses (and the trajectory's first pose, where the arm
+    starts) through the inverse kinematics every ``IK_STRIDE`` steps, joints interpolated to every step,
+    then joint servo controls with velocity feed-forward."""
+    assert scene.arm is not None
+    arm = scene.arm
+    b, n = poses.shape[:2]
+    h = float(scene.model.opt.timestep)
+    path = np.concatenate([traj[:, :1], poses], axis=1)  # sample k is the pose at time k·h
+    q, solution, samples = arm.track(path, h, IK_STRIDE)
+    control = np.empty((b, n, scene.nu))
+    hand = scene.grip_to_ctrl(grips)
+    control[:, :, : hand.shape[-1]] = hand[None]
+    control[:, :, arm.ctrl_adr] = arm.joint_controls(q, h)[:, 1:]
+    objs = None if object_poses is None else _check_object_poses(object_poses, b)
+    state0 = scene.initial_states(traj[:, 0, :], objs, arm_qpos=q[:, 0])
+    return Episode(
+        initial_state=state0,
+        control=control,
+        close_step=n_reach,
+        control_spec=ARM_CONTROL_SPEC,
+        ik=solution.report(grasp_from=int(np.searchsorted(samples, n_reach))),
+    )
 
 
 def commanded_poses(
@@ -192,9 +257,11 @@ class GraspSimulator:
         nthread: int = 1,
         object_poses: Mapping[str, ArrayLike] | None = None,
         objects: Sequence[str] | None = None,
+        scene: str = "floating",
     ) -> GraspSimulator:
-        """Build the scene (:func:`common.scene.build_scene`) and a simulator for it."""
-        return cls(build_scene(target, object_poses, objects), nthread)
+        """Build the scene (:func:`common.scene.build_scene`; ``scene`` is ``"floating"`` or ``"arm"``)
+        and a simulator for it."""
+        return cls(build_scene(target, object_poses, objects, scene), nthread)
 
     def __init__(self, scene: Scene, nthread: int = 1) -> None:
         if not isinstance(nthread, int) or nthread < 1:
@@ -229,7 +296,7 @@ class GraspSimulator:
         :func:`build_episode` for the arguments."""
         episode = build_episode(self.scene, trajectories, dt, timing, object_poses)
         sensordata, _ = self.rollout(episode)
-        return evaluate(self.scene, sensordata, episode.close_step)
+        return evaluate(self.scene, sensordata, episode.close_step, ik=episode.ik)
 
     def rollout(self, episode: Episode, *, with_states: bool = False) -> tuple[Array, Array | None]:
         """The raw native roll-out: ``sensordata`` ``(B, nstep, nsensordata)`` and, if asked, the full
@@ -245,7 +312,7 @@ class GraspSimulator:
             self._data,
             np.ascontiguousarray(episode.initial_state),
             np.ascontiguousarray(episode.control),
-            control_spec=CONTROL_SPEC,
+            control_spec=episode.control_spec,
             skip_checks=True,
             nstep=n,
             state=states,
@@ -275,7 +342,7 @@ def simulate_reference(
                     mujoco.mj_getState(m, d, states[r, t], full)
                     states[r, t + 1 :] = states[r, t]
                 break
-            mujoco.mj_setState(m, d, episode.control[r, t], CONTROL_SPEC)
+            mujoco.mj_setState(m, d, episode.control[r, t], episode.control_spec)
             mujoco.mj_step(m, d)
             sensordata[r, t] = d.sensordata
             if states is not None:
@@ -283,8 +350,9 @@ def simulate_reference(
     return sensordata, states
 
 
-def evaluate(scene: Scene, sensordata: Array, close_step: int) -> GraspResult:
-    """Reduce recorded sensor data ``(B, nstep, nsensordata)`` to the grasp outcome."""
+def evaluate(scene: Scene, sensordata: Array, close_step: int, *, ik: IkReport | None = None) -> GraspResult:
+    """Reduce recorded sensor data ``(B, nstep, nsensordata)`` to the grasp outcome (with the arm's
+    inverse-kinematics residuals ``ik``, when there is an arm)."""
     contacts = sensordata[:, :, scene.finger_contact_adr] > 0  # (B, nstep, 5)
     fingers = contacts[:, close_step:, :].sum(axis=-1).max(axis=-1)
     end = contacts[:, -1, :]
@@ -308,6 +376,10 @@ def evaluate(scene: Scene, sensordata: Array, close_step: int) -> GraspResult:
         success=success,
         object_start=start,
         object_end=stop,
+        ik_error=None if ik is None else ik.position_error,
+        ik_rot_error=None if ik is None else ik.rotation_error,
+        joint_margin=None if ik is None else ik.joint_margin,
+        ik_grasp_error=None if ik is None else ik.grasp_error,
     )
 
 
