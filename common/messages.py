@@ -149,7 +149,8 @@ Text = Annotated[str, Field(max_length=MAX_TEXT)]
 Seconds = Annotated[float, Field(gt=0.0)]
 Stamp = Annotated[float, Field(ge=0.0)]
 """A wall-clock time (Unix seconds) on the sender's clock."""
-Seq = Annotated[int, Field(ge=0)]
+Seq = Annotated[int, Field(ge=0, lt=2**63)]
+"""A sequence number or count; below 2**63 so that it fits the stations' SQLite integers."""
 
 
 def _job_id(v: str) -> str:

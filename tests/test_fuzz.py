@@ -43,7 +43,7 @@ from typing import Any
 import msgpack
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, given, note, settings
 from hypothesis import strategies as st
 
 from avatar_station.api import create_app
@@ -55,6 +55,9 @@ from common import codec, keys
 from common import messages as m
 from common.codec import Reason, WireError
 from common.transport import Received
+from input_station.api import create_app as create_input_app
+from input_station.config import InputConfig
+from input_station.daemon import InputDaemon
 
 BUDGET: dict[str, int] = {
     "bytes": 1500,
@@ -63,8 +66,9 @@ BUDGET: dict[str, int] = {
     "intake": 1500,
     "dmp": 500,
     "handler": 2500,
+    "downlink": 1500,
 }
-"""Inputs per family in the default suite (11,500 in all)."""
+"""Inputs per family in the default suite (13,000 in all)."""
 SLOW_FACTOR = 10
 COUNTS: Counter[str] = Counter()
 MAX_SIZE = codec.DEFAULT_MAX_SIZE
@@ -476,6 +480,7 @@ def _fuzz(family: str, strategy: st.SearchStrategy[Any], check: Callable[[Any], 
     @given(strategy)
     def run(value: Any) -> None:
         COUNTS[family] += 1
+        note(f"input: {value!r:.3000}")
         check(value)
 
     run()
@@ -570,14 +575,15 @@ class RecordingTransport:
     """Stands in for the Zenoh transport: encodes what the daemon publishes, as the real one does, and keeps
     any failure (the daemon logs and swallows publishing errors, so they would go unseen)."""
 
-    def __init__(self) -> None:
+    def __init__(self, *, uplink: bool = False) -> None:
+        self.uplink = uplink
         self.published = 0
         self.failures: list[str] = []
 
     def publish(self, key: str, message: m.WireMessage) -> int:
         try:
             link = keys.parse(key)
-            assert not link.kind.uplink, key
+            assert link.kind.uplink == self.uplink, key
             assert type(message).__name__ == link.kind.message_type, (key, message)
             data = codec.encode(message)
             assert codec.decode(data) == message
@@ -716,6 +722,90 @@ def avatar(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Avatar]:
         a.close()
 
 
+# ------------------------------------------------------------------------------------------- the input side
+DOWN_PATTERNS: dict[str, tuple[str, type[m.WireMessage]]] = {
+    "acks": (keys.JOB_ACKS, m.JobAck),
+    "status": (keys.JOB_STATUSES, m.JobStatus),
+    "result": (keys.JOB_RESULTS, m.JobResult),
+    "world": (keys.WORLD, m.WorldState),
+    "heartbeat": (keys.HEARTBEATS_DOWN, m.Heartbeat),
+}
+_EXTREMES = st.sampled_from(_INTS + _FLOATS) | st.integers(0, 2**64 - 1)
+
+
+def _down_kind(key: str) -> str | None:
+    return next((k for k, (pattern, _) in DOWN_PATTERNS.items() if keys.key_matches(pattern, key)), None)
+
+
+@st.composite
+def downlink_samples(draw: st.DrawFn) -> tuple[str, bytes]:
+    """A downlink key and a payload: the message for the key (its numbers sometimes extreme), one for
+    another job, or anything."""
+    kind = draw(st.sampled_from(["acks", "status", "status", "result", "result", "world", "heartbeat", "x"]))
+    jid = draw(st.sampled_from(SEED_IDS) | st.uuids().map(str) | BAD_IDS)
+    key = {
+        "acks": f"mmt/down/acks/{jid}",
+        "status": f"mmt/down/jobs/{jid}/status",
+        "result": f"mmt/down/jobs/{jid}/result",
+        "world": "mmt/down/world",
+        "heartbeat": f"mmt/down/heartbeat/{draw(SITES)}",
+    }.get(kind) or draw(OTHER_KEYS)
+    choice = draw(st.sampled_from(["match", "match", "match", "mismatch", "any", "any"]))
+    if kind not in DOWN_PATTERNS or choice == "any":
+        return key, draw(ANY_PAYLOAD)
+    cls = DOWN_PATTERNS[kind][1]
+    tree = _tree(next(b for s, b in zip(SEEDS, SEED_BYTES, strict=True) if type(s) is cls))
+    if "job_id" in tree:
+        tree["job_id"] = jid if choice == "match" else draw(st.sampled_from(SEED_IDS))
+    for name in ("seq", "update_count", "fingers", "best_cost", "sent_at", "stamp", "last_seen"):
+        if name in tree and draw(st.booleans()):
+            tree[name] = draw(_EXTREMES)
+    if "state" in tree and draw(st.booleans()):
+        tree["state"] = draw(st.sampled_from([s.value for s in m.JobState]))
+    return key, msgpack.packb(tree, use_bin_type=True)
+
+
+class Operator:
+    """A real :class:`InputDaemon` on a temporary store, not started (no Zenoh, no HTTP), holding one job
+    per seed id, fed downlink samples by hand."""
+
+    def __init__(self, workdir: Path) -> None:
+        config = InputConfig.model_validate({"store": workdir / "input.sqlite", "http": {"token": "t0ken"}})
+        self.daemon = InputDaemon(config)
+        for jid in SEED_IDS:
+            self.daemon.submit_request(_request(jid))  # stored; with no transport, not sent
+        self.transport = RecordingTransport(uplink=True)
+        self.daemon.transport = self.transport  # type: ignore[assignment]
+
+    def close(self) -> None:
+        self.daemon.close()
+
+    def check(self, sample: tuple[str, bytes]) -> None:
+        """The handler never raises; a payload that does not decode as its key's message is counted."""
+        key, payload = sample
+        d = self.daemon
+        bad = d.counters["bad_downlink"]
+        d._handle(Received(key, payload, len(payload)))
+        kind = _down_kind(key)
+        refused = 0
+        if kind is not None:
+            try:
+                codec.decode(payload, expect=DOWN_PATTERNS[kind][1])
+            except WireError:
+                refused = 1
+        assert d.counters["bad_downlink"] == bad + refused
+        assert not self.transport.failures, self.transport.failures
+
+
+@pytest.fixture(scope="module")
+def operator(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Operator]:
+    o = Operator(tmp_path_factory.mktemp("fuzz-input"))
+    try:
+        yield o
+    finally:
+        o.close()
+
+
 def _api_still_answers(a: Avatar) -> None:
     """After the fuzz every read route answers 200 with JSON (no NaN, nothing unserialisable)."""
     from fastapi.testclient import TestClient  # imported here so that the module's warning filters apply
@@ -729,6 +819,18 @@ def _api_still_answers(a: Avatar) -> None:
     for job in [j for j in jobs if j["job_id"] == GOOD_ID] + jobs[:: max(len(jobs) // 40, 1)]:
         assert client.get(f"/jobs/{job['job_id']}").status_code == 200
         assert client.get(f"/jobs/{job['job_id']}/events").status_code == 200
+
+
+def _input_api_still_answers(o: Operator) -> None:
+    """After the fuzz the input station's read routes answer 200 with JSON."""
+    from fastapi.testclient import TestClient
+
+    client = TestClient(create_input_app(o.daemon, "t0ken"))
+    assert client.get("/health").json()["status"] == "ok"
+    jobs = client.get("/jobs").json()
+    assert {j["job_id"] for j in jobs} == set(SEED_IDS)
+    for jid in SEED_IDS:
+        assert client.get(f"/jobs/{jid}").status_code == 200
 
 
 # ---------------------------------------------------------------------------------------------- the tests
@@ -776,6 +878,14 @@ def test_the_avatar_handler_records_every_rejection_and_keeps_the_good_job(avata
     assert avatar.daemon.counters["accepted"] > 50 and avatar.daemon.counters["rejected"] > 500
     assert avatar.transport.published > 0
     _api_still_answers(avatar)
+
+
+def test_the_input_stations_downlink_handler_never_raises(operator: Operator) -> None:
+    _fuzz("downlink", downlink_samples(), operator.check, BUDGET["downlink"])
+    counters = operator.daemon.counters
+    assert counters["bad_downlink"] > 200 and counters["results"] > 0, counters
+    assert counters["statuses"] + counters["stale_statuses"] > 20 and counters["world_states"] > 0, counters
+    _input_api_still_answers(operator)
 
 
 def test_every_family_ran_its_budget(capsys: pytest.CaptureFixture[str]) -> None:
@@ -843,9 +953,25 @@ def test_regression_cancels_acks_and_heartbeats_must_name_their_keys_job_or_site
         a.close()
 
 
+def test_regression_sequence_numbers_beyond_sqlites_integers_are_refused(tmp_path: Path) -> None:
+    """A JobStatus with ``seq`` 2**63 decoded, then crashed the input station's store (OverflowError)."""
+    status = _tree(codec.encode(m.JobStatus(job_id=SEED_IDS[0], seq=1, state=m.JobState.LEARNING)))
+    with pytest.raises(WireError) as refused:
+        codec.decode(msgpack.packb(status | {"seq": 2**63}))
+    assert refused.value.reason == Reason.INVALID and refused.value.field == "seq"
+    o = Operator(tmp_path)
+    try:
+        for seq in (2**63, 2**64 - 1, 2**63 - 1):
+            o.check((keys.job_status(SEED_IDS[0]), msgpack.packb(status | {"seq": seq})))
+        assert o.daemon.counters["bad_downlink"] == 2
+        assert o.daemon.store.get(SEED_IDS[0]).status_seq == 2**63 - 1  # type: ignore[union-attr]
+    finally:
+        o.close()
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("family", [*CHECKS, "handler"])
-def test_ten_times_the_inputs(family: str, avatar: Avatar) -> None:
-    check = avatar.check if family == "handler" else CHECKS[family]
-    strategy = uplink_samples() if family == "handler" else FAMILIES[family]
+@pytest.mark.parametrize("family", list(BUDGET))
+def test_ten_times_the_inputs(family: str, avatar: Avatar, operator: Operator) -> None:
+    check = {"handler": avatar.check, "downlink": operator.check}.get(family) or CHECKS[family]
+    strategy = {"handler": uplink_samples(), "downlink": downlink_samples()}.get(family) or FAMILIES[family]
     _fuzz(f"slow_{family}", strategy, check, SLOW_FACTOR * BUDGET[family])
