@@ -25,27 +25,30 @@ rotation matrix ``(…, 3, 3)``. Position residuals are metres, rotation residua
 Where the arm stands
 --------------------
 At the table's ``−x`` edge, ``BASE_POSE = (−0.6, 0.15, 0)``, facing ``+x``: midway between the box's and
-the cylinder's default places, so both are 0.62 m away (the elbow bent ~80°, every joint ≥ 14° from its
-range's end) and the demonstrations' start pose is reachable too (elbow ~100°). The hand is mounted so
-that joint 7 is near 0 when the arm grasps straight ahead. The iiwa's elbow lets the wrist centre be
-0.42–0.815 m from the shoulder, so for a top grasp near the table the tool can be 0.42–0.81 m from the
-base's axis: a window of ±0.2 m along the line to the base (here ``x``), much more across it (``y``).
+the cylinder's default places, so both are 0.62 m from the base (the elbow bent ~80° at the grasp) and the
+demonstrations' start pose is reachable too (elbow ~100°); over the whole scripted demonstrations every
+joint stays ≥ 14° from the end of its range. The hand is mounted so that joint 7 is near 0 when the arm
+grasps straight ahead. The elbow lets the wrist centre be 0.42–0.815 m from the shoulder, so for a top
+grasp near the table the tool can be 0.42–0.81 m from the base's axis: a window of about ±0.2 m along the
+line to the base (here ``x``), much more across it (``y``).
 
-What the DMP alone (the goal moved with the object) then does, box and cylinder alike: every shift up to
-±20 cm in ``x`` and ``y`` and every yaw up to ±90° succeeds (the cylinder at ``x`` +20 cm already fails:
-the fast start of a retargeted DMP is more than the joint speed limits follow, and the lagging hand
-knocks the cylinder over); at ``x`` ±30 cm and beyond the grasp itself is out of reach (folded elbow
-towards the base, stretched arm away from it): no learning can fix those. Shifts in ``y`` up to ±40 cm
-stay reachable but approach the joint limits (5° margin at +40 cm) and the joint speed limits: the
-cylinder fails at ``y`` +30 and +40 cm (a learnable failure), the box lags up to 16 cm behind at −40 cm
-and still succeeds. Rotated objects are reached (joint 7 has ±175°) but a 90° turn makes the DMP turn the
-hand at ~3.6 rad/s at first, over joint 7's 2.4 rad/s, so the hand lags up to ~20° and catches up.
+What the DMP alone (its goal moved with the object) then does on the arm, scanned every 5 cm and 15°: the
+box succeeds for ``x`` −25…+25 cm, every ``y`` shift up to ±40 cm and every yaw up to ±90°; the cylinder
+for ``x`` −20…+15 cm, ``y`` −40…+25 cm (and +35) and every yaw. Beyond ±25–30 cm in ``x`` the grasp
+itself is out of reach (the elbow folded to its limit towards the base, the arm stretched away from it):
+no learning can fix those. The ``y`` shifts stay reachable but approach the limits (at ``y`` −40 cm the
+elbow is nearly straight at the grasp, at +40 cm it passes within 5° of its limit on the way) and the
+joint speed limits: a retargeted DMP starts fast (0.9 m/s for a 40 cm shift, against 0.43 m/s in the
+demonstration), the arm lags behind (up to 16–27 cm) and catches up; the box survives that, the cylinder
+is knocked over at ``x`` +20 cm and ``y`` +30 and +40 cm (learnable failures). Rotated objects are
+reached (joint 7 turns ±175°), but a 90° turn makes the DMP turn the hand at ~3.6 rad/s at first, over
+joint 7's 2.4 rad/s, so the hand lags up to ~20° and catches up.
 
 Putting the arm on the operator's side (``−y``, where the thumb side of the hand and the demonstrations'
-start pose put the demonstrator) would make ``y`` the hard direction as in the paper, but the box and the
-cylinder are 0.3 m apart in ``y``, so both would sit at the ends of the ±0.2 m window (the box's elbow
-within 9° of its limit, the cylinder 5 cm short of full stretch) and most failures would be unreachable
-grasps rather than learnable ones.
+start pose put the demonstrator) makes ``y`` the hard direction, as in the paper, but the box and the
+cylinder are 0.3 m apart in ``y``, so both then sit at the ends of the ±0.2 m window (the box's elbow
+within 9° of its limit, the cylinder 5 cm short of full stretch: a 10 cm shift already out of reach), and
+nearly every failure is an unreachable grasp rather than a learnable one.
 """
 
 from __future__ import annotations

@@ -176,7 +176,9 @@ def build_episode(
     The reach is resampled to the physics step (linear interpolation of the pose; the step-``k`` command
     is the pose at the end of step ``k``); the hand then stays at the last reach pose while the grip
     ramps from open to closed, holds, rises by ``lift_height`` along world ``z`` (minimum jerk) and holds.
-    ``object_poses`` ``(B, 6)`` places the target object per roll-out (default: the scene's pose).
+    ``object_poses`` ``(B, 6)`` places the target object per roll-out (default: the scene's pose). In the
+    arm scene these commanded poses go through the arm's IK (the episode's ``ik`` reports its residuals)
+    and the arm starts at rest in the configuration of the trajectory's first pose.
     """
     traj = _check_trajectories(trajectories)
     b = traj.shape[0]

@@ -42,6 +42,10 @@ def test_arm_scene_compiles_with_the_hand(arm_scene: Scene) -> None:
     joints = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j) for j in arm.JOINTS]
     assert np.all(m.jnt_limited[joints]) and np.allclose(m.jnt_range[joints, 1], arm.JOINT_LIMITS)
     assert np.allclose(m.actuator_forcerange[arm_scene.arm.ctrl_adr, 1], arm.TORQUE_LIMITS)
+    d = mujoco.MjData(m)  # the default initial state holds the hand at the demonstrations' start pose
+    mujoco.mj_setState(m, d, arm_scene.initial_state(), mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    mujoco.mj_kinematics(m, d)
+    np.testing.assert_allclose(d.xpos[arm_scene.hand_body_id], DEFAULT_HAND_POSE[:3], atol=1e-6)
     assert build_scene("box").kind == "floating" and build_scene("box").arm is None
     with pytest.raises(ValueError, match="unknown scene"):
         build_scene("box", scene="gantry")
@@ -168,3 +172,29 @@ def test_cli_runs_the_arm_scene(capsys: pytest.CaptureFixture[str]) -> None:
     assert "IK residual" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         main(["--scene", "gantry"])
+
+
+@pytest.mark.parametrize("target", ["box", "cylinder"])
+def test_moved_objects_on_the_arm(demos: dict[str, DemoSetup], target: str) -> None:
+    """The DMP alone with the goal transform: small shifts and turns succeed; 40 cm along the line to the
+    base (x) is out of reach, reported as an unreachable grasp; 40 cm across it (y) is reached."""
+    policy, timing = demos[target]
+    offsets = np.zeros((8, 6))
+    offsets[:4, :2] = [[0.1, 0.0], [-0.1, 0.0], [0.0, 0.1], [0.0, -0.1]]
+    offsets[4:6, 5] = np.radians([90.0, -90.0])
+    offsets[6:, 0] = [0.4, -0.4]
+    pose0 = OBJECTS[target].default_pose
+    objects = pose0 + offsets
+    trajectories = np.stack([policy.rollout(goal=policy.retarget(pose0, o)[1])[1] for o in objects])
+    with GraspSimulator.build(target, objects=[target], scene="arm") as sim:
+        r = sim.run(trajectories, policy.dt, timing, objects)
+    assert r.ik_grasp_error is not None
+    assert np.all(r.success[:6]) and np.all(r.fingers[:6] >= 4)
+    assert np.all(r.ik_grasp_error[:6] < arm.IK_TOLERANCE)  # turned: the hand lags, then catches up
+    assert not np.any(r.success[6:]) and np.all(r.ik_grasp_error[6:] > 0.1)
+    if target == "box":
+        across = pose0 + np.array([[0.0, 0.4, 0, 0, 0, 0], [0.0, -0.4, 0, 0, 0, 0]])
+        goals = [policy.retarget(pose0, o)[1] for o in across]
+        with GraspSimulator.build(target, objects=[target], scene="arm") as sim:
+            y = sim.run(np.stack([policy.rollout(goal=g)[1] for g in goals]), policy.dt, timing, across)
+        assert np.all(y.success) and np.all(y.ik_grasp_error < arm.IK_TOLERANCE)  # type: ignore[operator]
