@@ -11,16 +11,25 @@ Absence is shown against a control: each message that must not arrive is sent be
 the same path to the same subscriber; once the control has arrived (and a short grace has passed) the
 forbidden one is checked for. Zenoh clients forward puts to their router even when they know of no
 subscriber, so what stops a forbidden put is the router's ACL, not the sender.
+
+The HTTP exposure rules are checked on the real station daemons: each serves on loopback by default;
+every state-changing route in its OpenAPI spec refuses a request without the bearer token (401) or with
+a wrong one (403); and a daemon configured for a non-loopback address without a token exits with code 2,
+naming the field.
 """
 
 from __future__ import annotations
 
+import json
 import secrets
 import shutil
 import socket
 import subprocess
+import sys
 import threading
 import time
+import urllib.error
+import urllib.request
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -331,3 +340,107 @@ def test_a_station_cannot_publish_the_other_sites_direction(sites: Sites, side: 
         return key
 
     assert_blocked(inbox, forged, control)
+
+
+# ---------------------------------------------------------------------------------------------- HTTP exposure
+STATIONS = {"avatar": "avatar_station", "input": "input_station"}
+# What each API must guard (the test also finds any other state-changing route in the OpenAPI spec).
+GUARDED = {
+    "avatar": {("post", "/jobs/{job_id}/cancel")},
+    "input": {("post", "/demonstrations"), ("post", "/jobs/{job_id}/cancel")},
+}
+
+
+def _station_config(tmp_path: Path, station: str, http: str) -> Path:
+    extra = "\n[farm]\nworkers = 0\n" if station == "avatar" else ""
+    path = tmp_path / f"{station}.toml"
+    path.write_text(
+        f'store = "{tmp_path / station}.sqlite"\nexpected_delay = 0.01\n'
+        f'[zenoh]\nlisten = ["{free_loopback_endpoint()}"]\n[http]\n{http}\n{extra}'
+    )
+    return path
+
+
+def _run_station(station: str, config: Path) -> subprocess.Popen[bytes]:
+    """The real daemon (``python -m <station> --config``), its output in ``<config>.log``."""
+    with open(config.with_suffix(".log"), "wb") as log:
+        return subprocess.Popen(
+            [sys.executable, "-m", STATIONS[station], "--config", str(config)],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            cwd=config.parent,
+        )
+
+
+@pytest.mark.parametrize("station", ["avatar", "input"])
+def test_a_station_refuses_to_serve_http_beyond_loopback_without_a_token(
+    tmp_path: Path, station: str
+) -> None:
+    config = _station_config(tmp_path, station, 'host = "0.0.0.0"\nport = 0')
+    proc = _run_station(station, config)
+    assert proc.wait(timeout=60) == 2
+    text = config.with_suffix(".log").read_text()
+    assert f"{config}: http: " in text and "http.token" in text and "0.0.0.0" in text, text
+
+
+def _request(method: str, url: str, token: str | None) -> int:
+    req = urllib.request.Request(url, data=b"" if method != "GET" else None, method=method)
+    if token is not None:
+        req.add_header("Authorization", f"Bearer {token}")
+    try:
+        with urllib.request.urlopen(req, timeout=10) as resp:
+            return int(resp.status)
+    except urllib.error.HTTPError as exc:
+        return exc.code
+
+
+def _listening_addresses(port: int) -> set[str]:
+    """Local IPv4 addresses with a listening TCP socket on ``port`` (from /proc/net/tcp)."""
+    out = set()
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+        local, state = line.split()[1], line.split()[3]
+        addr, _, hex_port = local.partition(":")
+        if state == "0A" and int(hex_port, 16) == port:
+            out.add(socket.inet_ntoa(bytes.fromhex(addr)[::-1]))
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="reads listening sockets from /proc/net/tcp")
+@pytest.mark.parametrize("station", ["avatar", "input"])
+def test_a_station_serves_on_loopback_and_guards_every_state_changing_route(
+    tmp_path: Path, station: str
+) -> None:
+    token = secrets.token_urlsafe(16)
+    port = int(free_loopback_endpoint().rsplit(":", 1)[1])
+    config = _station_config(tmp_path, station, f'port = {port}\ntoken = "{token}"')
+    proc = _run_station(station, config)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        assert poll(lambda: proc.poll() is not None or _health_ok(base), 90.0)
+        assert proc.poll() is None, config.with_suffix(".log").read_text()
+        assert _listening_addresses(port) == {"127.0.0.1"}  # the default host: loopback only
+        with urllib.request.urlopen(f"{base}/openapi.json", timeout=10) as resp:
+            spec = json.loads(resp.read())
+        changing = {
+            (method, path)
+            for path, ops in spec["paths"].items()
+            for method in ops
+            if method in ("post", "put", "patch", "delete")
+        }
+        assert GUARDED[station] <= changing
+        for method, path in sorted(changing):
+            url = base + path.replace("{job_id}", keys.new_job_id())
+            assert _request(method.upper(), url, None) == 401, (method, path)
+            assert _request(method.upper(), url, "not-" + token) == 403, (method, path)
+            assert _request(method.upper(), url, token) not in (401, 403), (method, path)  # 404 or 422
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+    assert proc.returncode == 0
+
+
+def _health_ok(base: str) -> bool:
+    try:
+        return _request("GET", f"{base}/health", None) == 200
+    except OSError:
+        return False
