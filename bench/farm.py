@@ -16,7 +16,6 @@ import argparse
 import os
 import statistics
 import time
-from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -49,45 +48,33 @@ def batch(policy: dmp.Dmp, size: int, seed: int = 0) -> tuple[NDArray[np.float64
     return np.repeat(policy.rollout()[1][None], size, axis=0), objects
 
 
-def rate(evaluator: Evaluator, policy: dmp.Dmp, timing: GraspTiming, size: int, repeats: int) -> float:
-    """Median roll-outs per second over ``repeats`` batches (after one warm-up batch)."""
-    trajectories, objects = batch(policy, size)
-
-    def run() -> object:
-        return evaluator.evaluate("box", trajectories, policy.dt, timing, objects)
-
-    run()
-    return size / median_seconds(run, repeats)
-
-
-def median_seconds(fn: Callable[[], object], repeats: int) -> float:
-    samples = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        samples.append(time.perf_counter() - start)
-    return statistics.median(samples)
-
-
 def throughput(repeats: int) -> list[str]:
+    """Roll-outs/s per backend and batch size: the backends take turns batch by batch (all open at once,
+    idle workers cost nothing), so a change in the machine's load hits them alike; medians of
+    ``repeats`` turns after a warm-up turn."""
     policy, timing = box_demo()
-    rates: dict[tuple[str, int], float] = {}
     sizes = (8, 32)
-    with InProcessEvaluator() as local:
+    names = ("in-process", "1 worker", "2 workers")
+    with (
+        InProcessEvaluator() as local,
+        ProcessFarm(FarmConfig(workers=1)) as one,
+        ProcessFarm(FarmConfig(workers=2)) as two,
+    ):
+        backends: dict[str, Evaluator] = dict(zip(names, (local, one, two), strict=True))
+        samples: dict[tuple[str, int], list[float]] = {(n, b): [] for n in names for b in sizes}
         for size in sizes:
-            rates["in-process", size] = rate(local, policy, timing, size, repeats)
-    for workers in (1, 2):
-        with ProcessFarm(FarmConfig(workers=workers)) as farm:
-            for size in sizes:
-                rates[f"{workers} worker{'s' if workers > 1 else ''}", size] = rate(
-                    farm, policy, timing, size, repeats
-                )
-    lines = [
-        f"{'backend':>12} {'batch':>5} {'roll-outs/s':>11} {'vs in-proc':>10} {'vs 1 worker':>11}",
-    ]
+            trajectories, objects = batch(policy, size)
+            for turn in range(repeats + 1):
+                for name, evaluator in backends.items():
+                    start = time.perf_counter()
+                    evaluator.evaluate("box", trajectories, policy.dt, timing, objects)
+                    if turn:  # turn 0 warms up (scene build, caches)
+                        samples[name, size].append(size / (time.perf_counter() - start))
+    rates = {key: statistics.median(v) for key, v in samples.items()}
+    lines = [f"{'backend':>12} {'batch':>5} {'roll-outs/s':>11} {'vs in-proc':>10} {'vs 1 worker':>11}"]
     for (name, size), r in rates.items():
-        local_rate, one = rates["in-process", size], rates["1 worker", size]
-        lines.append(f"{name:>12} {size:>5} {r:>11.1f} {r / local_rate:>9.2f}× {r / one:>10.2f}×")
+        local_rate, one_rate = rates["in-process", size], rates["1 worker", size]
+        lines.append(f"{name:>12} {size:>5} {r:>11.1f} {r / local_rate:>9.2f}× {r / one_rate:>10.2f}×")
     for size in sizes:
         scaling = rates["2 workers", size] / rates["1 worker", size]
         overhead = 1.0 - rates["1 worker", size] / rates["in-process", size]
