@@ -128,6 +128,7 @@ AclMessage = Literal[
 Flow = Literal["ingress", "egress"]
 PUBLISH: Final[tuple[AclMessage, ...]] = ("put", "delete")
 SUBSCRIBE: Final[tuple[AclMessage, ...]] = ("declare_subscriber",)
+BOTH_FLOWS: Final[tuple[Flow, ...]] = ("ingress", "egress")
 
 
 def uses_tls(endpoint: str) -> bool:
@@ -203,7 +204,7 @@ class AclRule(BaseModel):
     messages: Annotated[list[AclMessage], Field(min_length=1)] = Field(
         default_factory=lambda: [*PUBLISH, *SUBSCRIBE]
     )
-    flows: Annotated[list[Flow], Field(min_length=1)] = Field(default_factory=lambda: ["ingress", "egress"])
+    flows: Annotated[list[Flow], Field(min_length=1)] = Field(default_factory=lambda: list(BOTH_FLOWS))
     permission: Literal["allow", "deny"] = "allow"
 
 

@@ -55,7 +55,8 @@ ROUTERS = {
     "input": DEPLOY / "zenoh" / "input-router.json5",
     "avatar": DEPLOY / "zenoh" / "avatar-router.json5",
 }
-CONFIGS = {
+DaemonConfig = AvatarConfig | InputConfig | RelayConfig
+CONFIGS: dict[str, tuple[Path, type[DaemonConfig]]] = {
     "avatar-station": (DEPLOY / "config" / "avatar-station.toml", AvatarConfig),
     "input-station": (DEPLOY / "config" / "input-station.toml", InputConfig),
     "netem": (DEPLOY / "config" / "netem.toml", RelayConfig),
@@ -147,8 +148,9 @@ def station_zenoh(hosts: Hosts, name: str, folder: Path) -> ZenohSettings:
     path, model = CONFIGS[name]
     local = folder / path.name
     local.write_text(hosts.apply(path.read_text()))
-    config = load_toml(model, local)
-    return config.zenoh  # type: ignore[attr-defined,no-any-return]
+    config: DaemonConfig = load_toml(model, local)
+    assert not isinstance(config, RelayConfig)
+    return config.zenoh
 
 
 # ----------------------------------------------------------------------------------------------- certificates
@@ -209,7 +211,9 @@ def test_router_configs_load_and_say_what_the_design_asks(hosts: Hosts, tmp_path
     assert get("mode") == "router"
     assert get("scouting/multicast/enabled") is False and get("scouting/gossip/enabled") is False
     assert get("transport/link/protocols") == ["tls"]
-    endpoints = [*get("listen/endpoints"), *get("connect/endpoints")]  # type: ignore[misc]
+    listen, connect = get("listen/endpoints"), get("connect/endpoints")
+    assert isinstance(listen, list) and isinstance(connect, list)
+    endpoints = [*listen, *connect]
     assert endpoints and all(e.startswith("tls/") for e in endpoints)
     assert ("tls/avatar.mmt.example:7447" in text) == (site == "input")  # the operator site dials
     tls = get("transport/link/tls")
@@ -370,7 +374,7 @@ def test_daemon_configs_validate(hosts: Hosts, tmp_path: Path, name: str) -> Non
     assert info.value.fields and all(".tls." in f for f in info.value.fields), info.value
     local = tmp_path / path.name
     local.write_text(hosts.apply(path.read_text()))
-    config = load_toml(model, local)
+    config: DaemonConfig = load_toml(model, local)
     sessions = [config.input, config.avatar] if isinstance(config, RelayConfig) else [config.zenoh]
     for z in sessions:
         assert z.mode == "client" and z.tls is not None and z.tls.mutual and z.tls.verify_name_on_connect

@@ -33,6 +33,7 @@ import urllib.request
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import pytest
 import zenoh
@@ -159,23 +160,40 @@ class Sites:
     pki: Pki
     opened: list[zenoh.Session]
 
-    def station(self, identity: str | Identity, endpoint: str, *, mode: str = "client") -> zenoh.Session:
+    def station(
+        self, identity: str | Identity, endpoint: str, *, mode: Literal["client", "peer"] = "client"
+    ) -> zenoh.Session:
         """A session with ``identity``'s certificate, a client (or peer) of the router at ``endpoint``."""
         ident = self.pki.ids[identity] if isinstance(identity, str) else identity
-        settings = ZenohSettings(mode=mode, connect=[endpoint], tls=ident.tls(), gossip=False)  # type: ignore[arg-type]
+        settings = ZenohSettings(mode=mode, connect=[endpoint], tls=ident.tls(), gossip=False)
         session = open_session(settings)
         self.opened.append(session)
         return session
 
 
-def _router(identity: Identity, listen: str, connect: list[str], **acl: object) -> zenoh.Session:
+def _router(
+    identity: Identity,
+    listen: str,
+    connect: list[str],
+    *,
+    sends: str,
+    receives: str,
+    local: str,
+    station: str,
+    far: str,
+) -> zenoh.Session:
+    """A site's router: TLS on ``listen``, linked to ``connect``, with the site ACL for its ``station``
+    common name (on loopback only) and the ``far`` router's."""
+    acl = site_access_control(
+        sends=sends,
+        receives=receives,
+        stations=[station],
+        far_site=[far],
+        local=local,
+        interfaces=_loopback_interfaces(),
+    )
     settings = ZenohSettings(
-        mode="router",
-        listen=[listen],
-        connect=connect,
-        gossip=False,
-        tls=identity.tls(),
-        access_control=site_access_control(interfaces=_loopback_interfaces(), **acl),  # type: ignore[arg-type]
+        mode="router", listen=[listen], connect=connect, gossip=False, tls=identity.tls(), access_control=acl
     )
     return open_session(settings)
 
@@ -190,8 +208,8 @@ def sites(pki: Pki) -> Iterator[Sites]:
         sends=keys.UP_ALL,
         receives=keys.DOWN_ALL,
         local="mmt/input/**",
-        stations=[INPUT_STATION],
-        far_site=[AVATAR_ROUTER],
+        station=INPUT_STATION,
+        far=AVATAR_ROUTER,
     )
     avatar_router = _router(
         pki.ids[AVATAR_ROUTER],
@@ -200,8 +218,8 @@ def sites(pki: Pki) -> Iterator[Sites]:
         sends=keys.DOWN_ALL,
         receives=keys.UP_ALL,
         local="mmt/avatar/**",
-        stations=[AVATAR_STATION],
-        far_site=[INPUT_ROUTER],
+        station=AVATAR_STATION,
+        far=INPUT_ROUTER,
     )
     s = Sites(input_endpoint, avatar_endpoint, input_router, avatar_router, pki, [])
     try:
