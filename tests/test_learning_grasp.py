@@ -8,6 +8,11 @@ box ``ERROR`` metres from where it truly is, in a direction where the hand does 
 are where the true box lies from the perceived one: 0° = +x along the finger row, 90° = +y towards the
 fingers; at 3 cm the box fails in 90°, 225°, 270° and 315°). Learning runs in the ``true`` world (the
 paper's evaluation mode): PI² with goal learning, 7 roll-outs per update plus 2 reused, at most 100.
+
+The reward is sparser than Φ suggests: Φ counts the most fingers touching the box at once while closing
+and lifting, so a box pushed away under five brushing fingers costs as little as a grasp (at 3 cm, 270°
+and 315° fail with Φ = 0). Learning then finds the grasp by exploration alone: the goal noise must carry a
+roll-out into a grasp. That is why small goal exploration fails at large errors (the hard regime).
 """
 
 from __future__ import annotations
