@@ -274,11 +274,14 @@ def test_stations_with_the_right_certificates_publish_their_keys_across_the_rout
     inp = sites.station(INPUT_STATION, sites.input_endpoint)
     av = sites.station(AVATAR_STATION, sites.avatar_endpoint)
     jobs, acks = Inbox(av, keys.JOB_REQUESTS), Inbox(inp, keys.JOB_ACKS)
+    # A subscription wider than the station's direction is refused as a whole (the rule must include it).
+    wide = Inbox(sites.station(AVATAR_STATION, sites.avatar_endpoint), "mmt/**")
     job_id = keys.new_job_id()
     put_when_matched(inp, keys.job_request(job_id))
     assert poll(lambda: jobs.has(keys.job_request(job_id))), "the job did not reach the avatar station"
     put_when_matched(av, keys.job_ack(job_id))
     assert poll(lambda: acks.has(keys.job_ack(job_id))), "the ack did not reach the input station"
+    assert wide.keys == []
     # Mutual authentication: each router knows the far end of every link by its certificate's name.
     by_zid = {str(link.zid): link for link in sites.input_router.info.links()}
     assert by_zid[str(inp.zid())].auth_identifier == INPUT_STATION
