@@ -17,6 +17,9 @@
 
     [task]                             # default task settings of new jobs (common.messages.TaskSettings)
     learner = "pi2"
+
+    [device]                           # the haptic device stream (DeviceSettings)
+    stiffness = 2000.0                 # N/m; damping = 5.0 N·s/m, max_force = 12.0 N, record_rate = 100.0 Hz
 """
 
 from __future__ import annotations
@@ -39,6 +42,26 @@ class InputHttp(HttpSettings):
     port: Annotated[int, Field(ge=0, le=65535)] = 8460
 
 
+class DeviceSettings(BaseModel):
+    """The haptic device stream (``input_station.device``, ``input_station.haptics``): local keys only.
+
+    ``stiffness`` (N/m), ``damping`` (N·s/m) and ``max_force`` (N) shape the contact force; recordings
+    from the stream are resampled at ``record_rate`` Hz and dropped past ``max_record_s``;
+    ``switch_interval`` (s) caps the interpreter's thread switch interval so the rendering thread gets the
+    GIL quickly (``sys.setswitchinterval``, process-wide).
+    """
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    enabled: bool = True
+    stiffness: Annotated[float, Field(gt=0.0, le=20_000.0)] = 2000.0
+    damping: Annotated[float, Field(ge=0.0, le=200.0)] = 5.0
+    max_force: Annotated[float, Field(gt=0.0, le=100.0)] = 12.0
+    record_rate: Annotated[float, Field(ge=10.0, le=1000.0)] = 100.0
+    max_record_s: Annotated[float, Field(gt=0.0, le=3600.0)] = 300.0
+    switch_interval: Annotated[float, Field(ge=0.0, le=0.005)] = 0.0005
+
+
 class InputConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
@@ -51,3 +74,4 @@ class InputConfig(BaseModel):
     zenoh: ZenohSettings = Field(default_factory=_default_zenoh)
     http: InputHttp = Field(default_factory=InputHttp)
     task: TaskSettings = Field(default_factory=TaskSettings)
+    device: DeviceSettings = Field(default_factory=DeviceSettings)

@@ -45,6 +45,7 @@ from common.transport import Received, Transport
 from input_station.api import create_app
 from input_station.config import InputConfig
 from input_station.demos import encode_job
+from input_station.haptics import DeviceStream
 from input_station.local_model import LocalModel
 from input_station.store import InputJob, InputStore
 
@@ -80,6 +81,7 @@ class InputDaemon:
         self._threads: list[threading.Thread] = []
         self.transport: Transport | None = None
         self.http: HttpServer | None = None
+        self.device: DeviceStream | None = None  # the haptic device stream (input_station.haptics)
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> InputDaemon:
@@ -93,6 +95,8 @@ class InputDaemon:
                 self.outbox.add(job_id, job_id, now - 1e9)  # due at once: custody still open
         self._spawn("intake", self._intake_loop)
         self._spawn("timers", self._timer_loop)
+        if cfg.device.enabled:
+            self.device = DeviceStream(self, cfg.device).start(self.transport.session)
         self.http = HttpServer(
             create_app(self, cfg.http.token, cfg.task), cfg.http.host, cfg.http.port
         ).start()
@@ -122,6 +126,8 @@ class InputDaemon:
         self.stop_event.set()
         if self.http is not None:
             self.http.stop()
+        if self.device is not None:
+            self.device.close()
         if self.transport is not None:
             self.transport.close()
         for t in self._threads:
@@ -353,4 +359,5 @@ class InputDaemon:
             "counters": counters,
             "local_model": self.model.snapshot(),
             "expected_delay_s": self.config.expected_delay,
+            "device": None if self.device is None else self.device.snapshot(),
         }
