@@ -7,6 +7,7 @@
 - ``GET /jobs``, ``GET /jobs/{id}``: jobs as the operator sees them, delayed by the link.
 - ``POST /jobs/{id}/cancel`` (token).
 - ``GET /health``: the remote site's reachability, counters, the local model.
+- ``GET /`` and ``GET /display/...``: the predictive display (:mod:`input_station.display`).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from common.messages import TaskSettings
 from common.operator import Demonstration, scripted_demo
 from common.service import bearer_guard
 from input_station.demos import MAX_FILE_BYTES, DemoFormatError, from_arrays, parse_csv, parse_npz
+from input_station.display import create_router as create_display_router
 from input_station.local_model import LocalModel
 from input_station.store import InputJob, InputStore
 
@@ -197,6 +199,7 @@ def create_app(control: InputControl, token: str = "", default_task: TaskSetting
         return control.health()
 
     app.include_router(jobs)
+    app.include_router(create_display_router(control))  # GET /, /display/*: the predictive display
     return app
 
 
