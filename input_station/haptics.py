@@ -290,10 +290,10 @@ class HapticRenderer:
         """Forget the proxy: the next pose starts from the device (a device that reconnects, or jumps)."""
         self._in_contact, self._prev_depth, self._prev_stamp = False, 0.0, None
 
-    def _place_hand(self, data: mujoco.MjData, pos: ArrayLike, rpy: ArrayLike, grip: float) -> None:
+    def _place_hand(self, data: mujoco.MjData, pos: Array, rpy: Array, grip: float) -> None:
         a = self._hand_adr
         data.qpos[a : a + 3] = pos
-        data.qpos[a + 3 : a + 7] = euler_quat(float(rpy[0]), float(rpy[1]), float(rpy[2]))  # type: ignore[index]
+        data.qpos[a + 3 : a + 7] = euler_quat(float(rpy[0]), float(rpy[1]), float(rpy[2]))
         g = min(max(grip, 0.0), 1.0)
         flex = PRESHAPE + g * (GRIP_CLOSED - GRIP_OPEN) / 3.0
         data.qpos[self._flex_adr] = min(max(flex, FLEX_RANGE[0]), FLEX_RANGE[1])
@@ -341,18 +341,18 @@ class HapticRenderer:
         if self._in_contact:
             # Surfaces seen from the proxy, outside them: their half-spaces hold near the surface, so the
             # device may sink as deep as it likes without the proxy escaping through a side or the far face.
-            a, c, _, f = self._query(self._proxy, grasping)
+            a, c, _, touching = self._query(self._proxy, grasping)
             queries += 1
-            fingers |= f
+            fingers |= touching
             rows.append(a)
             offs.append(c)
             if a.shape[0]:
                 delta = project_halfspaces(a, c - a @ device)
         for _ in range(p.max_queries):
             x = device + delta
-            a, c, deepest, f = self._query(x, grasping)
+            a, c, deepest, touching = self._query(x, grasping)
             queries += 1
-            fingers |= f
+            fingers |= touching
             if deepest <= p.tolerance:
                 break
             rows.append(a)
@@ -384,6 +384,45 @@ class HapticRenderer:
         )
 
     # ------------------------------------------------------------------ display
+    def _close_on_objects(self, d: mujoco.MjData, sweep: int = 12, refine: int = 4) -> None:
+        """Curl each finger only until it first touches an object, as the tendon's adaptive closing would
+        (for the picture only: the haptic query keeps the commanded curl). A fully curled finger can pass
+        over an object it would have met on the way, so the curl is swept from open, then bisected."""
+        m, adr = self.model, self._flex_adr.reshape(len(FINGERS), 3)
+        target = d.qpos[adr[:, 0]].copy()
+
+        def touching(flex: Array) -> NDArray[np.bool_]:
+            d.qpos[adr] = flex[:, None]
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_collision(m, d)
+            out = np.zeros(len(FINGERS), dtype=bool)
+            n = d.ncon
+            if n:
+                geoms = np.array(d.contact.geom[:n])[np.array(d.contact.dist[:n]) < 0]
+                for g1, g2 in geoms:
+                    h, w = (g2, g1) if self.is_hand[g2] else (g1, g2)
+                    if self.finger_of[h] >= 0 and self.is_object[w]:
+                        out[self.finger_of[h]] = True
+            return out
+
+        lo = np.full(len(FINGERS), PRESHAPE)
+        hi = target.copy()
+        stopped = np.zeros(len(FINGERS), dtype=bool)
+        for k in range(1, sweep + 1):
+            flex = np.where(stopped, lo, PRESHAPE + (target - PRESHAPE) * k / sweep)
+            hit = touching(flex) & ~stopped
+            hi = np.where(hit, flex, hi)
+            stopped |= hit
+            lo = np.where(stopped, lo, flex)
+            if stopped.all():
+                break
+        for _ in range(refine if stopped.any() else 0):
+            mid = np.where(stopped, (lo + hi) / 2, lo)
+            hit = touching(mid)
+            hi = np.where(stopped & hit, mid, hi)
+            lo = np.where(stopped & ~hit, mid, lo)
+        d.qpos[adr] = lo[:, None]
+
     def frame(
         self, hand_pose: ArrayLike | None, grip: float, objects: Mapping[str, ArrayLike] | None = None
     ) -> list[dict[str, Any]]:
@@ -402,6 +441,8 @@ class HapticRenderer:
             if hand_pose is not None:
                 hp = np.asarray(hand_pose, dtype=float)
                 self._place_hand(d, hp[:3], hp[3:6], grip)
+                if grip >= self.params.grasp_grip:
+                    self._close_on_objects(d)
             mujoco.mj_kinematics(m, d)
             out = []
             root = m.body_rootid

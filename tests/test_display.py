@@ -30,7 +30,7 @@ import httpx
 import pytest
 
 from common.zenoh_config import ZenohSettings, free_loopback_endpoint
-from input_station.config import InputConfig
+from input_station.config import InputConfig, InputHttp
 from input_station.daemon import InputDaemon
 from input_station.device import DeviceClient
 from input_station.scenario import RunOptions, Stack
@@ -56,7 +56,7 @@ def station(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[InputDae
     config = InputConfig(
         store=tmp_path_factory.mktemp("display") / "input.sqlite",
         zenoh=ZenohSettings(listen=[free_loopback_endpoint()]),
-        http={"port": port, "token": "t0ken"},
+        http=InputHttp(port=port, token="t0ken"),
     )
     with InputDaemon(config) as daemon:
         yield daemon, f"http://127.0.0.1:{port}"
@@ -247,14 +247,14 @@ def _report(request: pytest.FixtureRequest) -> Callable[[str], None]:
 
 
 def _painted(browser: Browser, canvas: str) -> int:
-    """How many of a canvas's pixels are painted (not its background)."""
+    """How many of a canvas's pixels show something (not the empty background, rgb 13 15 18)."""
     return int(
         browser.js(
             f"""(() => {{
             const c = document.getElementById({canvas!r}), d = c.getContext('2d')
               .getImageData(0, 0, c.width, c.height).data;
             let n = 0;
-            for (let i = 0; i < d.length; i += 4) if (d[i + 3] > 0) n++;
+            for (let i = 0; i < d.length; i += 4) if (d[i] !== 13 || d[i + 1] !== 15 || d[i + 2] !== 18) n++;
             return n; }})()"""
         )
     )

@@ -236,7 +236,7 @@ def test_latest_slot_keeps_only_the_newest() -> None:
 
 
 def _world(seq: int, box_xy: tuple[float, float]) -> WorldState:
-    return WorldState(seq=seq, objects={"box": [box_xy[0], box_xy[1], 0.035, 0.0, 0.0, 0.0]})
+    return WorldState(seq=seq, objects={"box": np.array([box_xy[0], box_xy[1], 0.035, 0.0, 0.0, 0.0])})
 
 
 def test_the_scene_follows_world_reports_but_not_while_recording() -> None:

@@ -1,6 +1,7 @@
 // The predictive display: draws the scene's geoms (boxes, cylinders, capsules, spheres, the table plane)
-// on two canvases with a small perspective projection and painter's sorting, from the input station's
-// server-sent snapshots (/display/events). Drag a view to orbit, scroll to zoom.
+// on two canvases with a small perspective camera and a z-buffered software rasterizer (no WebGL needed,
+// so it draws the same in a headless browser), from the input station's server-sent snapshots
+// (/display/events). Drag a view to orbit, scroll to zoom.
 "use strict";
 
 const PIPELINE = ["sent", "acknowledged", "received", "planning", "simulating", "learning", "deploying"];
@@ -27,46 +28,57 @@ function rotate(g, v) {
           m[6] * v[0] + m[7] * v[1] + m[8] * v[2]];
 }
 
-// Faces {pts, n, rgba} and spheres {c, r, rgba} of one geom, in world coordinates.
-function primitives(g) {
-  const out = { faces: [], spheres: [] };
-  const s = g.size, rgba = g.rgba;
-  if (g.type === "box") {
+// Triangles [p0, p1, p2] (world coordinates) of one geom's surface: boxes, cylinders, capsules (a
+// cylinder with two hemispheres), spheres and the table plane, as MuJoCo sizes them.
+function triangles(g) {
+  const s = g.size, out = [];
+  const quad = (a, b, c, d) => { out.push([a, b, c], [a, c, d]); };
+  const at = (p) => toWorld(g, p);
+  if (g.type === "box" || g.type === "plane") {
+    const h = g.type === "plane" ? [s[0], s[1], 0] : s;
     const c = [];
-    for (let i = 0; i < 8; i++) {
-      c.push(toWorld(g, [(i & 1 ? 1 : -1) * s[0], (i & 2 ? 1 : -1) * s[1], (i & 4 ? 1 : -1) * s[2]]));
+    for (let i = 0; i < 8; i++) c.push(at([(i & 1 ? 1 : -1) * h[0], (i & 2 ? 1 : -1) * h[1], (i & 4 ? 1 : -1) * h[2]]));
+    if (g.type === "plane") { quad(c[4], c[5], c[7], c[6]); return out; }
+    for (const f of [[0, 2, 6, 4], [1, 5, 7, 3], [0, 4, 5, 1], [2, 3, 7, 6], [0, 1, 3, 2], [4, 6, 7, 5]]) {
+      quad(c[f[0]], c[f[1]], c[f[2]], c[f[3]]);
     }
-    const faces = [[[0, 2, 6, 4], [-1, 0, 0]], [[1, 5, 7, 3], [1, 0, 0]], [[0, 4, 5, 1], [0, -1, 0]],
-                   [[2, 3, 7, 6], [0, 1, 0]], [[0, 1, 3, 2], [0, 0, -1]], [[4, 6, 7, 5], [0, 0, 1]]];
-    for (const [idx, n] of faces) out.faces.push({ pts: idx.map((i) => c[i]), n: rotate(g, n), rgba });
   } else if (g.type === "cylinder" || g.type === "capsule") {
-    const r = s[0], h = s[1], k = g.type === "cylinder" ? 20 : 10;
-    const ring = (z) => Array.from({ length: k }, (_, i) => {
+    const r = s[0], h = s[1], k = g.type === "cylinder" ? 24 : 12;
+    const ring = (z, rr) => Array.from({ length: k }, (_, i) => {
       const a = (2 * Math.PI * i) / k;
-      return toWorld(g, [r * Math.cos(a), r * Math.sin(a), z]);
+      return at([rr * Math.cos(a), rr * Math.sin(a), z]);
     });
-    const top = ring(h), bottom = ring(-h);
-    for (let i = 0; i < k; i++) {
-      const j = (i + 1) % k, a = (2 * Math.PI * (i + 0.5)) / k;
-      out.faces.push({ pts: [bottom[i], bottom[j], top[j], top[i]],
-                       n: rotate(g, [Math.cos(a), Math.sin(a), 0]), rgba });
-    }
+    const top = ring(h, r), bottom = ring(-h, r);
+    for (let i = 0; i < k; i++) quad(bottom[i], bottom[(i + 1) % k], top[(i + 1) % k], top[i]);
     if (g.type === "cylinder") {
-      out.faces.push({ pts: top, n: rotate(g, [0, 0, 1]), rgba });
-      out.faces.push({ pts: bottom.slice().reverse(), n: rotate(g, [0, 0, -1]), rgba });
+      const ct = at([0, 0, h]), cb = at([0, 0, -h]);
+      for (let i = 0; i < k; i++) { out.push([ct, top[i], top[(i + 1) % k]], [cb, bottom[(i + 1) % k], bottom[i]]); }
     } else {
-      out.spheres.push({ c: toWorld(g, [0, 0, h]), r, rgba });
-      out.spheres.push({ c: toWorld(g, [0, 0, -h]), r, rgba });
+      for (const sign of [1, -1]) { // hemispheres in four latitude bands
+        let prev = sign > 0 ? top : bottom;
+        for (let j = 1; j <= 4; j++) {
+          const phi = (j / 4) * (Math.PI / 2);
+          const next = j === 4 ? Array(k).fill(at([0, 0, sign * (h + r)]))
+                               : ring(sign * (h + r * Math.sin(phi)), r * Math.cos(phi));
+          for (let i = 0; i < k; i++) quad(prev[i], prev[(i + 1) % k], next[(i + 1) % k], next[i]);
+          prev = next;
+        }
+      }
     }
   } else if (g.type === "sphere") {
-    out.spheres.push({ c: g.pos.slice(), r: s[0], rgba });
+    const r = s[0], k = 12, rows = 6;
+    let prev = Array(k).fill(at([0, 0, -r]));
+    for (let j = 1; j <= rows; j++) {
+      const phi = -Math.PI / 2 + (j / rows) * Math.PI;
+      const next = Array.from({ length: k }, (_, i) => {
+        const a = (2 * Math.PI * i) / k;
+        return at([r * Math.cos(phi) * Math.cos(a), r * Math.cos(phi) * Math.sin(a), r * Math.sin(phi)]);
+      });
+      for (let i = 0; i < k; i++) quad(prev[i], prev[(i + 1) % k], next[(i + 1) % k], next[i]);
+      prev = next;
+    }
   }
   return out;
-}
-
-function colour(rgba, shade, alpha) {
-  const f = (v) => Math.round(255 * Math.min(1, v * shade));
-  return `rgba(${f(rgba[0])},${f(rgba[1])},${f(rgba[2])},${alpha ?? rgba[3]})`;
 }
 
 class View {
@@ -114,40 +126,19 @@ class View {
   draw() {
     const ctx = this.ctx, W = this.canvas.width, H = this.canvas.height;
     this.setCamera();
-    ctx.clearRect(0, 0, W, H);
-    // The table (its plane and the slab under it) is the background: painted first, never sorted among
-    // the objects (its big faces would hide whatever stands on it farther away).
-    for (const g of this.geoms) if (g.type === "plane") this.drawTable(g);
-    const items = [];
+    if (!this.image || this.image.width !== W || this.image.height !== H) {
+      this.image = ctx.createImageData(W, H);
+      this.depth = new Float32Array(W * H);
+    }
+    const px = this.image.data, depth = this.depth;
+    for (let i = 0; i < W * H; i++) { px[4 * i] = 13; px[4 * i + 1] = 15; px[4 * i + 2] = 18; px[4 * i + 3] = 255; }
+    depth.fill(Infinity);
     for (const g of this.geoms) {
-      if (g.part === "table") continue;
-      const prim = primitives(g);
-      for (const f of prim.faces) {
-        const centre = scale(f.pts.reduce((a, b) => add(a, b), [0, 0, 0]), 1 / f.pts.length);
-        if (dot(f.n, sub(this.eye, centre)) <= 0) continue; // back face
-        const pts = f.pts.map((p) => this.project(p));
-        if (pts.some((p) => p === null)) continue;
-        const shade = 0.4 + 0.6 * Math.max(0, dot(f.n, LIGHT));
-        items.push({ z: pts.reduce((a, p) => a + p[2], 0) / pts.length, pts, fill: colour(f.rgba, shade) });
-      }
-      for (const s of prim.spheres) {
-        const c = this.project(s.c);
-        if (c) items.push({ z: c[2], circle: [c[0], c[1], (s.r * this.focal) / c[2]], fill: colour(s.rgba, 0.9) });
-      }
+      if (g.part === "table" && g.type !== "plane") continue; // the slab under the table top is never seen
+      const grid = g.type === "plane";
+      for (const t of triangles(g)) this.raster(t, g.rgba, grid);
     }
-    items.sort((a, b) => b.z - a.z);
-    for (const it of items) {
-      ctx.fillStyle = it.fill;
-      ctx.beginPath();
-      if (it.circle) {
-        ctx.arc(it.circle[0], it.circle[1], Math.max(it.circle[2], 0.5), 0, 2 * Math.PI);
-      } else {
-        ctx.moveTo(it.pts[0][0], it.pts[0][1]);
-        for (const p of it.pts.slice(1)) ctx.lineTo(p[0], p[1]);
-        ctx.closePath();
-      }
-      ctx.fill();
-    }
+    ctx.putImageData(this.image, 0, 0);
     if (this.extras) this.drawExtras(this.extras);
     ctx.fillStyle = "#c8ccd4";
     ctx.font = "13px system-ui, sans-serif";
@@ -155,24 +146,42 @@ class View {
     if (this.note) ctx.fillText(this.note, 10, H - 10);
   }
 
-  drawTable(g) {
-    const ctx = this.ctx, s = g.size;
-    const corners = [[-s[0], -s[1], 0], [s[0], -s[1], 0], [s[0], s[1], 0], [-s[0], s[1], 0]]
-      .map((p) => this.project(toWorld(g, p)));
-    if (corners.some((p) => p === null)) return;
-    ctx.fillStyle = colour(g.rgba, 0.75);
-    ctx.beginPath();
-    ctx.moveTo(corners[0][0], corners[0][1]);
-    for (const p of corners.slice(1)) ctx.lineTo(p[0], p[1]);
-    ctx.closePath();
-    ctx.fill();
-    ctx.strokeStyle = "rgba(0,0,0,0.18)";
-    ctx.lineWidth = 1;
-    for (let v = -0.6; v <= 0.6001; v += 0.1) { // a 10 cm grid for depth
-      for (const [a, b] of [[[v, -0.6, 0], [v, 0.6, 0]], [[-0.6, v, 0], [0.6, v, 0]]]) {
-        const p = this.project(a), q = this.project(b);
-        if (!p || !q) continue;
-        ctx.beginPath(); ctx.moveTo(p[0], p[1]); ctx.lineTo(q[0], q[1]); ctx.stroke();
+  // One triangle into the z-buffered image: flat, two-sided Lambert shading; the table gets a 10 cm grid
+  // (world x, y interpolated perspective-correctly).
+  raster(t, rgba, grid) {
+    const W = this.canvas.width, H = this.canvas.height, px = this.image.data, depth = this.depth;
+    const p = t.map((v) => this.project(v));
+    if (p[0] === null || p[1] === null || p[2] === null) return;
+    let n = norm(cross(sub(t[1], t[0]), sub(t[2], t[0])));
+    if (dot(n, sub(this.eye, t[0])) < 0) n = scale(n, -1);
+    const shade = 0.38 + 0.62 * Math.max(0, dot(n, LIGHT));
+    const r = 255 * Math.min(1, rgba[0] * shade), gr = 255 * Math.min(1, rgba[1] * shade);
+    const b = 255 * Math.min(1, rgba[2] * shade);
+    const [x0, y0, z0] = p[0], [x1, y1, z1] = p[1], [x2, y2, z2] = p[2];
+    const area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0);
+    if (Math.abs(area) < 1e-9) return;
+    const minX = Math.max(0, Math.floor(Math.min(x0, x1, x2))), maxX = Math.min(W - 1, Math.ceil(Math.max(x0, x1, x2)));
+    const minY = Math.max(0, Math.floor(Math.min(y0, y1, y2))), maxY = Math.min(H - 1, Math.ceil(Math.max(y0, y1, y2)));
+    const iz0 = 1 / z0, iz1 = 1 / z1, iz2 = 1 / z2;
+    for (let y = minY; y <= maxY; y++) {
+      const sy = y + 0.5;
+      for (let x = minX; x <= maxX; x++) {
+        const sx = x + 0.5;
+        const w0 = ((x1 - sx) * (y2 - sy) - (x2 - sx) * (y1 - sy)) / area;
+        const w1 = ((x2 - sx) * (y0 - sy) - (x0 - sx) * (y2 - sy)) / area;
+        const w2 = 1 - w0 - w1;
+        if (w0 < 0 || w1 < 0 || w2 < 0) continue;
+        const iz = w0 * iz0 + w1 * iz1 + w2 * iz2, z = 1 / iz, i = y * W + x;
+        if (z >= depth[i]) continue;
+        depth[i] = z;
+        let k = 1;
+        if (grid) {
+          const wx = (w0 * t[0][0] * iz0 + w1 * t[1][0] * iz1 + w2 * t[2][0] * iz2) * z;
+          const wy = (w0 * t[0][1] * iz0 + w1 * t[1][1] * iz1 + w2 * t[2][1] * iz2) * z;
+          const fx = Math.abs(wx * 10 - Math.round(wx * 10)), fy = Math.abs(wy * 10 - Math.round(wy * 10));
+          if (Math.min(fx, fy) < 0.02 * z) k = 0.82;
+        }
+        px[4 * i] = r * k; px[4 * i + 1] = gr * k; px[4 * i + 2] = b * k;
       }
     }
   }
