@@ -407,6 +407,7 @@ class ReplayReport:
     """How a replay went: poses sent, answers heard, timing, and the job if it was recorded."""
 
     sent: int
+    late: int
     answered: int
     duration_s: float
     rate_hz: float
@@ -448,8 +449,9 @@ def replay(
 
     ``rate`` resamples it first (a 100 Hz file played as a 1 kHz device); ``record`` names the object: the
     replay is then wrapped in record start/stop and the stop's reply (with the job id) is in the report.
-    Sample ``i`` is sent at ``t0 + times[i] / speed`` on the monotonic clock; a late sample is sent at once
-    and the schedule is kept (no catch-up bursts beyond the samples already due).
+    Sample ``i`` is sent at ``t0 + times[i] / speed`` on the monotonic clock. When the sender wakes late,
+    it sends the newest sample that is due and skips the ones it superseded (counted in ``late``), as a
+    device reporting where it is now would: no bursts of stale poses.
     """
     if rate is not None:
         demo = resample_demo(demo, rate)
@@ -463,13 +465,16 @@ def replay(
             raise RuntimeError(f"the station would not start recording: {started.error}")
     times = (demo.times - demo.times[0]) / speed
     t0 = time.monotonic() + 0.005
-    last = 0
-    for i in range(times.shape[0]):
-        due = t0 + times[i]
-        wait = due - time.monotonic()
+    last, sent, i, n = 0, 0, 0, times.shape[0]
+    while i < n:
+        wait = t0 + times[i] - time.monotonic()
         if wait > 0:
             time.sleep(wait)
+        # A device sends where it is now: samples already superseded when this one is late are skipped.
+        i = max(i, int(np.searchsorted(times, time.monotonic() - t0, side="right")) - 1)
         last = client.send(demo.poses[i], float(demo.grip[i]))
+        sent += 1
+        i += 1
     duration = time.monotonic() - t0
     stop = None
     if record is not None:
@@ -480,10 +485,11 @@ def replay(
         log = client.log
         answered, max_force, contacts = log.count, log.max_force, log.contacts
     return ReplayReport(
-        sent=int(times.shape[0]),
+        sent=sent,
+        late=n - sent,
         answered=answered,
         duration_s=duration,
-        rate_hz=times.shape[0] / duration if duration > 0 else 0.0,
+        rate_hz=sent / duration if duration > 0 else 0.0,
         round_trip_p50_ms=float(np.percentile(rt, 50) * 1e3) if rt.size else None,
         round_trip_p99_ms=float(np.percentile(rt, 99) * 1e3) if rt.size else None,
         max_force=max_force,

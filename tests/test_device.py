@@ -140,7 +140,7 @@ def test_a_replay_is_answered_pose_by_pose_with_the_same_seq(station: tuple[str,
     short = Demonstration(times=demo.times[:300], poses=demo.poses[:300], grip=demo.grip[:300])
     with dev.DeviceClient.connect(endpoint) as client:
         report = dev.replay(client, short)
-        assert report.sent == 300 and report.record is None
+        assert report.sent + report.late == 300 and report.sent > 0 and report.record is None
         assert report.answered > 0  # poses overwritten before the loop took them get no answer
         assert report.round_trip_p50_ms is not None
         last = client.latest
@@ -188,5 +188,5 @@ def test_the_cli_replays_a_file_and_reports(
     path.write_text(to_csv(Demonstration(demo.times[:50], demo.poses[:50], demo.grip[:50])))
     assert dev.main(["replay", str(path), "--connect", endpoint, "--speed", "4", "--json"]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert out["sent"] == 50 and out["answered"] >= 1 and out["record"] is None
+    assert out["sent"] + out["late"] == 50 and out["answered"] >= 1 and out["record"] is None
     assert dev.main(["replay", str(tmp_path) + "/missing.csv", "--connect", endpoint]) == 2
