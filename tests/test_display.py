@@ -22,7 +22,7 @@ import tempfile
 import threading
 import time
 import urllib.request
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -241,11 +241,6 @@ def _artifacts() -> Path:
     return Path(os.environ.get("MMT_TEST_ARTIFACTS") or ROOT / "out" / "test-artifacts")
 
 
-def _report(request: pytest.FixtureRequest) -> Callable[[str], None]:
-    reporter = request.config.pluginmanager.get_plugin("terminalreporter")
-    return (lambda line: reporter.write_line(line)) if reporter is not None else print
-
-
 def _painted(browser: Browser, canvas: str) -> int:
     """How many of a canvas's pixels show something (not the empty background, rgb 13 15 18)."""
     return int(
@@ -261,7 +256,7 @@ def _painted(browser: Browser, canvas: str) -> int:
 
 
 def test_the_page_follows_a_running_job_through_the_moon_link(
-    chromium: str, tmp_path: Path, request: pytest.FixtureRequest
+    chromium: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """The real daemons on the ``moon`` link (1.3 s each way): the page loads, shows the link up, the
     device's contact, the world as reported 1.3 s late, and a job going from its first state to
@@ -300,4 +295,5 @@ def test_the_page_follows_a_running_job_through_the_moon_link(
         finally:
             browser.close()
     assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and shot.stat().st_size > 20_000
-    _report(request)(f"\ndisplay screenshot: {shot}")
+    with capsys.disabled():  # shown in every run, not only on failure
+        print(f"\ndisplay screenshot: {shot}")
