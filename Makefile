@@ -12,6 +12,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[test]'
 	@bash scripts/ensure-render-libs.sh
+	@bash scripts/ensure-chromium.sh
 	@touch $(STAMP)
 
 install: $(STAMP)
@@ -35,6 +36,7 @@ bench: $(STAMP)
 	$(PY) bench/dmp.py
 	$(PY) bench/sim.py
 	$(PY) bench/netem.py
+	$(PY) bench/haptics.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
