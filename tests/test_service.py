@@ -64,12 +64,14 @@ def test_a_300_ms_link_delays_the_operators_view_by_that_much(tmp_path: Path) ->
         view = stack.follow(job_id, timeout=120)
         events = http_json("GET", f"{stack.avatar_url}/jobs/{job_id}/events")
     stats = codec_json(stack.stats_file)
-    measured = stats["up"]["delay"]["mean"]
+    # The median, not the mean: a shared machine that stalls the relay process for 100 ms once in a while
+    # must not read as a slower link.
+    measured = stats["up"]["delay"]["p50"]
     assert abs(measured - 0.300) <= 0.020
     at_avatar = {e["seq"]: e["t"] for e in events}
     lags = [v["received_at"] - at_avatar[v["seq"]] for v in view["views"] if v["seq"] in at_avatar]
     assert len(lags) >= 3
-    down = stats["down"]["delay"]["mean"]
+    down = stats["down"]["delay"]["p50"]
     assert abs(statistics.median(lags) - down) <= 0.030
     assert abs(statistics.median(lags) - 0.300) <= 0.040
     stack.cleanup()
