@@ -14,14 +14,15 @@ from __future__ import annotations
 
 import base64
 import binascii
+import csv
 from typing import Annotated, Any, Literal, Protocol
 
 import numpy as np
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request
 from pydantic import BaseModel, ConfigDict, Field
 
-from common.messages import TaskSettings
-from common.operator import Demonstration, scripted_demo
+from common.messages import MAX_DURATION, TaskSettings
+from common.operator import Demonstration, scripted_demo, split_demo
 from common.service import bearer_guard
 from input_station.demos import MAX_FILE_BYTES, DemoFormatError, from_arrays, parse_csv, parse_npz
 from input_station.display import create_router as create_display_router
@@ -109,9 +110,17 @@ def _demo_from(upload: DemonstrationUpload, model: LocalModel) -> tuple[Demonstr
             data = base64.b64decode(upload.file.data_base64, validate=True)
         except (binascii.Error, ValueError):
             raise HTTPException(422, "file.data_base64 is not valid base64") from None
-        parse = parse_csv if upload.file.format == "csv" else parse_npz
-        return parse(data), f"file:{upload.file.format}"
+        return _parse_file(upload.file.format, data), f"file:{upload.file.format}"
     except (DemoFormatError, ValueError) as exc:
+        raise HTTPException(422, f"unusable demonstration: {exc}") from None
+
+
+def _parse_file(kind: str, data: bytes) -> Demonstration:
+    """A CSV or NPZ demonstration; whatever the parsers choke on (a CSV the csv module refuses, a .npy
+    instead of an .npz, ragged columns) is the upload's fault: 422."""
+    try:
+        return parse_csv(data) if kind == "csv" else parse_npz(data)
+    except (DemoFormatError, ValueError, TypeError, csv.Error) as exc:
         raise HTTPException(422, f"unusable demonstration: {exc}") from None
 
 
@@ -160,10 +169,7 @@ def create_app(control: InputControl, token: str = "", default_task: TaskSetting
         if len(body) > MAX_FILE_BYTES:
             raise HTTPException(413, f"body over {MAX_FILE_BYTES} bytes")
         if ctype in ("text/csv", "application/x-npz", "application/octet-stream"):
-            try:
-                demo = parse_csv(body) if ctype == "text/csv" else parse_npz(body)
-            except (DemoFormatError, UnicodeDecodeError) as exc:
-                raise HTTPException(422, f"unusable demonstration: {exc}") from None
+            demo = _parse_file("csv" if ctype == "text/csv" else "npz", body)
             task = _task({"learner": learner} if learner else None, base_task)
             kind = object or "box"
             job = _submit(control, demo, kind, None, task, f"upload:{ctype}")
@@ -213,6 +219,14 @@ def _submit(
 ) -> InputJob:
     if pose is not None and (len(pose) != 6 or not np.all(np.isfinite(pose))):
         raise HTTPException(422, "object_pose must be six finite numbers")
+    try:
+        reach_duration = split_demo(demo)[0].duration
+    except ValueError:
+        reach_duration = 0.0  # not a grasp: submitting says why
+    if reach_duration > MAX_DURATION:  # checked before the DMP fit, whose work grows with it
+        raise HTTPException(
+            422, f"the reach lasts {reach_duration:.0f} s, more than the {MAX_DURATION:.0f} s allowed"
+        )
     try:
         return control.submit(demo, kind, pose, task, source=source)
     except (DemoFormatError, ValueError) as exc:
