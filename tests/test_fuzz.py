@@ -1,5 +1,6 @@
-"""Bad input never crashes anything: property-based fuzz of the codec, the intake and the avatar's uplink
-handler (hypothesis, derandomized, so every run feeds the same inputs).
+"""Bad input never crashes anything: property-based fuzz of the codec, the avatar's intake and uplink
+handler, and the input station's downlink handler (hypothesis, derandomized: every run feeds the same
+inputs).
 
 What is fed, family by family (each a strategy below):
 
@@ -11,22 +12,27 @@ What is fed, family by family (each a strategy below):
   deep nest; fields removed; unknown fields added; wrong schema versions; other or unknown ``type`` tags;
 - ``intake`` and ``handler``: uplink samples, a random key (good, wrong-kind, non-canonical and random job
   ids, random text) with a payload from any family above, or a valid message whose job id (or site) is not
-  its key's.
+  its key's;
+- ``dmp``: JobRequests whose DMP takes extreme values the field types allow (huge weights, gains, poses,
+  tiny steps, phases near 0 and 1): what reaches the roll-out at intake;
+- ``downlink``: what the avatar sends, for known and unknown jobs, with extreme numbers, or anything.
 
 What must hold:
 
 - :func:`common.codec.decode` raises only :class:`~common.codec.WireError` with a documented reason, and
   never through its catch-all safety net; or it returns a message that re-encodes and decodes back equal;
 - :func:`avatar_station.intake.parse_job_request` never raises, and returns ``Accepted`` (key id = message
-  id) or ``Rejected`` with a reason and a message;
+  id, a finite roll-out) or ``Rejected`` with a reason and a message;
 - ``AvatarDaemon._handle`` (a real daemon on a temporary store, not started: no Zenoh, no HTTP, the
   pipeline idle) never raises; every refused sample leaves exactly one ``rejections`` row with its reason,
   and a ``rejected`` job when its key names a job not seen before; an accepted one is stored byte for byte;
   a job stored before the fuzz stays exactly as it was; everything published encodes; and the daemon's HTTP
-  API still answers every route afterwards.
+  API still answers every route afterwards;
+- ``InputDaemon._handle`` (likewise not started) never raises and counts every payload that does not decode
+  as its key's message; its HTTP API still answers afterwards.
 
-The default suite feeds :data:`BUDGET` inputs (counted and printed by the last test); ``-m slow`` runs ten
-times as many.
+The default suite feeds :data:`BUDGET` inputs (counted and printed by ``test_every_family_ran_its_budget``);
+``-m slow`` runs ten times as many.
 """
 
 from __future__ import annotations
@@ -972,6 +978,14 @@ def test_regression_sequence_numbers_beyond_sqlites_integers_are_refused(tmp_pat
 @pytest.mark.slow
 @pytest.mark.parametrize("family", list(BUDGET))
 def test_ten_times_the_inputs(family: str, avatar: Avatar, operator: Operator) -> None:
-    check = {"handler": avatar.check, "downlink": operator.check}.get(family) or CHECKS[family]
-    strategy = {"handler": uplink_samples(), "downlink": downlink_samples()}.get(family) or FAMILIES[family]
-    _fuzz(f"slow_{family}", strategy, check, SLOW_FACTOR * BUDGET[family])
+    strategy: st.SearchStrategy[Any]
+    check: Callable[[Any], object]
+    if family == "handler":
+        strategy, check = uplink_samples(), avatar.check
+    elif family == "downlink":
+        strategy, check = downlink_samples(), operator.check
+    else:
+        strategy, check = FAMILIES[family], CHECKS[family]
+    n = SLOW_FACTOR * BUDGET[family]
+    _fuzz(f"slow_{family}", strategy, check, n)
+    assert COUNTS[f"slow_{family}"] >= 0.95 * n
