@@ -126,6 +126,11 @@ def test_avatar_killed_mid_learning_resumes_from_its_checkpoint(
     wait_until(
         lambda: max(_updates(stack, job_id), default=0) >= 2, 120, "update 2", stack.daemons, poll=0.05
     )
+    # While it learns, the API answers and shows the queue behind it, in arrival order.
+    jobs = {j["job_id"]: j for j in http_json("GET", f"{stack.avatar_url}/jobs")}
+    assert [jobs[j]["queue_position"] for j in (job_id, *queued)] == [0, 1, 2]
+    health = http_json("GET", f"{stack.avatar_url}/health")
+    assert health["running"] == job_id and health["queue"] == queued
     stack.daemons.kill("avatar")
     stack.daemons.start("avatar")
     stack.wait_up()
