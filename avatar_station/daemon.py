@@ -267,19 +267,24 @@ class AvatarDaemon:
         try:
             link = keys.parse(item.key)
         except keys.BadKey as exc:
-            self.store.record_rejection(None, "bad_key", f"{name}: {exc}", item.size)
-            return None
+            return self._refuse(None, "bad_key", f"{name}: {exc}", item.size)
         try:
             msg = codec.decode(item.payload, expect=cls, max_size=self.config.max_message_size)
         except codec.WireError as exc:
-            self.store.record_rejection(link.job_id, str(exc.reason), f"{name}: {exc.message}", item.size)
-            return None
+            return self._refuse(link.job_id, str(exc.reason), f"{name}: {exc.message}", item.size)
         named = msg.sender if isinstance(msg, Heartbeat) else getattr(msg, "job_id", None)
         if named != (link.site if isinstance(msg, Heartbeat) else link.job_id):
             detail = f"{name}: the message names {named!r}, its key {item.key!r}"
-            self.store.record_rejection(link.job_id, "id_mismatch", detail, item.size)
-            return None
+            return self._refuse(link.job_id, "id_mismatch", detail, item.size)
         return msg
+
+    def _refuse(self, job_id: str | None, reason: str, detail: str, size: int) -> None:
+        """Record a refused uplink message and count it by reason (``/health``, ``/metrics``)."""
+        with self._lock:
+            self.counters["rejected"] += 1
+            self.rejections_by_reason[reason] = self.rejections_by_reason.get(reason, 0) + 1
+        log.warning("refused an uplink message: %s: %s", reason, detail)
+        self.store.record_rejection(job_id, reason, detail, size)
 
     # ------------------------------------------------------------------ downlink
     def _publish(self, key: str, message: Any) -> None:

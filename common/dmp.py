@@ -45,6 +45,7 @@ DIM_NAMES = ("x", "y", "z", "roll", "pitch", "yaw")
 MIN_SAMPLES = 10
 DEFAULT_DT = 0.01
 DEFAULT_CUTOFF_HZ = 8.0
+MAX_SMOOTH_SAMPLES = 200_000
 _SMALL_AMPLITUDE = 1e-6
 
 
@@ -324,7 +325,7 @@ def _forced_response(w: Array, t: Array, duration: float, n_basis: int, p: DmpPa
     return lfilter(b, a, w @ basis_t, axis=-1)
 
 
-@lru_cache(maxsize=64)
+@lru_cache(maxsize=16)
 def _forcing_system(
     n: int, span: float, duration: float, n_basis: int, p: DmpParameters
 ) -> tuple[Array, ...]:
@@ -426,7 +427,9 @@ def _interp(grid: Array, t: Array, y: Array) -> Array:
 def _smooth(t: Array, y: Array, cutoff_hz: float | None) -> tuple[Array, Array]:
     """The demo on a uniform grid at its median step, low-passed at ``cutoff_hz`` without phase lag,
     with its first and last samples kept."""
-    step = max(float(np.median(np.diff(t))), 1e-4)
+    # The demo's own step, but never finer than 0.1 ms nor more than MAX_SMOOTH_SAMPLES samples: a
+    # long, densely sampled demo must not cost gigabytes.
+    step = max(float(np.median(np.diff(t))), 1e-4, float(t[-1]) / MAX_SMOOTH_SAMPLES)
     grid = np.linspace(0.0, float(t[-1]), max(round(float(t[-1]) / step), 1) + 1)
     yu = _interp(grid, t, y)
     nyquist = 0.5 / float(grid[1] - grid[0])

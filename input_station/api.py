@@ -14,15 +14,14 @@ from __future__ import annotations
 
 import base64
 import binascii
-import csv
 from typing import Annotated, Any, Literal, Protocol
 
 import numpy as np
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request
 from pydantic import BaseModel, ConfigDict, Field
 
-from common.messages import MAX_DURATION, TaskSettings
-from common.operator import Demonstration, scripted_demo, split_demo
+from common.messages import TaskSettings
+from common.operator import Demonstration, scripted_demo
 from common.service import bearer_guard
 from input_station.demos import MAX_FILE_BYTES, DemoFormatError, from_arrays, parse_csv, parse_npz
 from input_station.display import create_router as create_display_router
@@ -120,7 +119,7 @@ def _parse_file(kind: str, data: bytes) -> Demonstration:
     instead of an .npz, ragged columns) is the upload's fault: 422."""
     try:
         return parse_csv(data) if kind == "csv" else parse_npz(data)
-    except (DemoFormatError, ValueError, TypeError, csv.Error) as exc:
+    except DemoFormatError as exc:
         raise HTTPException(422, f"unusable demonstration: {exc}") from None
 
 
@@ -219,14 +218,6 @@ def _submit(
 ) -> InputJob:
     if pose is not None and (len(pose) != 6 or not np.all(np.isfinite(pose))):
         raise HTTPException(422, "object_pose must be six finite numbers")
-    try:
-        reach_duration = split_demo(demo)[0].duration
-    except ValueError:
-        reach_duration = 0.0  # not a grasp: submitting says why
-    if reach_duration > MAX_DURATION:  # checked before the DMP fit, whose work grows with it
-        raise HTTPException(
-            422, f"the reach lasts {reach_duration:.0f} s, more than the {MAX_DURATION:.0f} s allowed"
-        )
     try:
         return control.submit(demo, kind, pose, task, source=source)
     except (DemoFormatError, ValueError) as exc:

@@ -215,13 +215,24 @@ class InputDaemon:
                 log.exception("could not handle a sample on %s", item.key)
 
     def _decode(self, item: Received, cls: type[Any]) -> Any:
+        """The message on ``item``, or ``None`` (counted and logged) if it does not decode or names another
+        job or site than its key does: a payload never redirects itself to someone else's job."""
         try:
-            return codec.decode(item.payload, expect=cls, max_size=self.config.max_message_size)
-        except codec.WireError as exc:
-            with self._lock:
-                self.counters["bad_downlink"] += 1
-            log.warning("bad %s on %s: %s", cls.__name__, item.key, exc)
-            return None
+            message = codec.decode(item.payload, expect=cls, max_size=self.config.max_message_size)
+            link = keys.parse(item.key)
+        except (codec.WireError, ValueError) as exc:
+            return self._bad(item, cls, str(exc))
+        if link.job_id is not None and getattr(message, "job_id", link.job_id) != link.job_id:
+            return self._bad(item, cls, f"its job id {message.job_id} is not its key's")
+        if link.site is not None and getattr(message, "sender", link.site) != link.site:
+            return self._bad(item, cls, f"its sender {message.sender!r} is not its key's")
+        return message
+
+    def _bad(self, item: Received, cls: type[Any], why: str) -> None:
+        with self._lock:
+            self.counters["bad_downlink"] += 1
+        log.warning("bad %s on %s: %s", cls.__name__, item.key, why)
+        return None
 
     def _handle(self, item: Received) -> None:
         if keys.key_matches(keys.JOB_ACKS, item.key):

@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from common import dmp, keys
-from common.messages import DmpSpec, GraspTiming, JobRequest, TaskSettings
+from common.messages import MAX_DURATION, DmpSpec, GraspTiming, JobRequest, TaskSettings
 from common.operator import Demonstration, split_demo
 
 COLUMNS = ("t", "x", "y", "z", "roll", "pitch", "yaw", "grip")
@@ -45,7 +45,7 @@ def from_arrays(t: ArrayLike, poses: ArrayLike, grip: ArrayLike) -> Demonstratio
         times = np.asarray(t, dtype=float)
         p = np.asarray(poses, dtype=float)
         g = np.asarray(grip, dtype=float)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise DemoFormatError(f"demonstration arrays are not numeric: {exc}") from None
     if times.ndim != 1:
         raise DemoFormatError(f"t must be 1-D, got shape {times.shape}")
@@ -70,6 +70,14 @@ def from_arrays(t: ArrayLike, poses: ArrayLike, grip: ArrayLike) -> Demonstratio
 
 
 def parse_csv(data: bytes | str) -> Demonstration:
+    """A demonstration from CSV text; :class:`DemoFormatError` for anything unusable."""
+    try:
+        return _parse_csv(data)
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise DemoFormatError(f"not a readable CSV file: {exc}") from None
+
+
+def _parse_csv(data: bytes | str) -> Demonstration:
     text = data.decode("utf-8") if isinstance(data, bytes) else data
     reader = csv.reader(io.StringIO(text))
     try:
@@ -97,15 +105,26 @@ def parse_csv(data: bytes | str) -> Demonstration:
 
 
 def parse_npz(data: bytes) -> Demonstration:
+    """A demonstration from an ``.npz`` file; :class:`DemoFormatError` for anything unusable (a ``.npy``,
+    ragged columns, object arrays)."""
     try:
-        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+        loaded = np.load(io.BytesIO(data), allow_pickle=False)
+    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
+        raise DemoFormatError(f"not a readable .npz file: {exc}") from None
+    if not isinstance(loaded, np.lib.npyio.NpzFile):
+        raise DemoFormatError("a single .npy array, not an .npz archive of named arrays")
+    try:
+        with loaded as z:
             arrays: Mapping[str, np.ndarray] = {k: z[k] for k in z.files}
     except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
         raise DemoFormatError(f"not a readable .npz file: {exc}") from None
     if {"t", "poses", "grip"} <= set(arrays):
         return from_arrays(arrays["t"], arrays["poses"], arrays["grip"])
     if set(COLUMNS) <= set(arrays):
-        poses = np.column_stack([arrays[c] for c in COLUMNS[1:7]])
+        try:
+            poses = np.column_stack([arrays[c] for c in COLUMNS[1:7]])
+        except ValueError as exc:
+            raise DemoFormatError(f"the .npz columns do not line up: {exc}") from None
         return from_arrays(arrays["t"], poses, arrays["grip"])
     raise DemoFormatError(f"the .npz holds {sorted(arrays)}; want t, poses, grip or the columns {COLUMNS}")
 
@@ -135,6 +154,10 @@ def encode_job(
         reach, timing = split_demo(demo)
     except ValueError as exc:
         raise DemoFormatError(f"cannot split the demonstration into reach and grasp: {exc}") from None
+    if reach.duration > MAX_DURATION:  # before the fit, whose work grows with the reach
+        raise DemoFormatError(
+            f"the reach lasts {reach.duration:.0f} s, more than the {MAX_DURATION:.0f} s allowed"
+        )
     try:
         fitted = dmp.fit(reach.times, reach.poses, n_basis=n_basis)
     except ValueError as exc:

@@ -260,3 +260,13 @@ def test_from_arrays_rejects_bad_fields() -> None:
         dmp.Dmp.from_arrays({**arrays, "alpha": -1.0})
     with pytest.raises(ValueError, match="duration"):
         dmp.Dmp.from_arrays({**arrays, "duration": 0.0})
+
+
+def test_a_long_dense_demo_is_smoothed_on_a_bounded_grid() -> None:
+    """A 10-minute demo at 10 kHz (6 M samples) fits without building a 6 M-sample smoothing grid."""
+    from common.dmp import MAX_SMOOTH_SAMPLES, _smooth
+
+    t = np.linspace(0.0, 600.0, 6_000_001)
+    y = np.zeros((t.size, 1))
+    grid, smooth = _smooth(t, y, 8.0)
+    assert grid.size <= MAX_SMOOTH_SAMPLES + 1 and smooth.shape == (grid.size, 1)

@@ -787,7 +787,8 @@ class Operator:
         self.daemon.close()
 
     def check(self, sample: tuple[str, bytes]) -> None:
-        """The handler never raises; a payload that does not decode as its key's message is counted."""
+        """The handler never raises; a payload that does not decode as its key's message, or that names
+        another job (or site) than its key, is counted."""
         key, payload = sample
         d = self.daemon
         bad = d.counters["bad_downlink"]
@@ -796,9 +797,17 @@ class Operator:
         refused = 0
         if kind is not None:
             try:
-                codec.decode(payload, expect=DOWN_PATTERNS[kind][1])
-            except WireError:
+                msg = codec.decode(payload, expect=DOWN_PATTERNS[kind][1])
+                link = keys.parse(key)
+            except (WireError, keys.BadKey):
                 refused = 1
+            else:
+                named_job = getattr(msg, "job_id", link.job_id)
+                named_site = getattr(msg, "sender", link.site)
+                refused = int(
+                    (link.job_id is not None and named_job != link.job_id)
+                    or (link.site is not None and named_site != link.site)
+                )
         assert d.counters["bad_downlink"] == bad + refused
         assert not self.transport.failures, self.transport.failures
 
