@@ -5,12 +5,12 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install demo grasp-demo test slow bench lint clean
+.PHONY: install demo grasp-demo test slow bench experiments experiments-full lint clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m pip install -q -e '.[test,ray,experiments]'
 	@bash scripts/ensure-render-libs.sh
 	@bash scripts/ensure-chromium.sh
 	@touch $(STAMP)
@@ -38,6 +38,13 @@ bench: $(STAMP)
 	$(PY) bench/farm.py
 	$(PY) bench/netem.py
 	$(PY) bench/haptics.py
+
+# A reduced sweep of the paper's experiments (under 20 minutes on 2 cores); experiments-full runs the whole one.
+experiments: $(STAMP)
+	MUJOCO_GL=egl $(VENV)/bin/mmt-experiment all --reduced --out docs/results
+
+experiments-full: $(STAMP)
+	MUJOCO_GL=egl $(VENV)/bin/mmt-experiment all --out out/experiments-full
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
