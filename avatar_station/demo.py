@@ -28,9 +28,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import argparse
 import json
 import logging
-import struct
 import sys
-import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,6 +40,7 @@ from numpy.typing import ArrayLike, NDArray
 from common import dmp
 from common.cost import CostTerms, rollout_cost
 from common.operator import scripted_demo, split_demo
+from common.render import Camera, render_frames, save_png
 from common.scene import FINGERS, OBJECT_KINDS, SCENE_KINDS, Scene, build_scene, resolve_object
 from common.sim import Episode, GraspResult, GraspSimulator, GraspTiming, build_episode, evaluate
 
@@ -168,17 +167,12 @@ def render_final(scene: Scene, episode: Episode, state: Array, path: Path) -> Pa
     model = scene.model
     data = mujoco.MjData(model)
     mujoco.mj_setState(model, data, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
-    mujoco.mj_setState(model, data, episode.control[0, -1], episode.control_spec)
     mujoco.mj_forward(model, data)
-    camera = mujoco.MjvCamera()
-    camera.lookat[:] = data.xpos[scene.object_body_id]
-    camera.distance, camera.azimuth, camera.elevation = 0.6, 130.0, -22.0
-    with mujoco.Renderer(model, *IMAGE_SIZE) as renderer:
-        renderer.update_scene(data, camera)
-        pixels = renderer.render()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(_png(pixels))
-    return path
+    camera = Camera(tuple(float(v) for v in data.xpos[scene.object_body_id]), 0.6)  # type: ignore[arg-type]
+    states = np.asarray(state, dtype=float)[None, None]
+    last = Episode(episode.initial_state[:1], episode.control[:1, -1:], 0, episode.control_spec)
+    (pixels,) = render_frames(scene, last, states, [0], camera, IMAGE_SIZE)
+    return save_png(path, pixels)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -271,28 +265,6 @@ def _ik_json(r: GraspResult) -> dict[str, float]:
 
 def _rounded(a: Array) -> list[float]:
     return [round(float(v), 4) for v in a]
-
-
-def _png(pixels: NDArray[np.uint8]) -> bytes:
-    """A minimal RGB PNG encoder (no imaging library needed)."""
-    rows, cols = pixels.shape[:2]
-    raw = b"".join(b"\x00" + pixels[r].tobytes() for r in range(rows))
-
-    def chunk(kind: bytes, body: bytes) -> bytes:
-        return (
-            struct.pack(">I", len(body))
-            + kind
-            + body
-            + struct.pack(">I", zlib.crc32(kind + body) & 0xFFFFFFFF)
-        )
-
-    header = struct.pack(">IIBBBBB", cols, rows, 8, 2, 0, 0, 0)
-    return (
-        b"\x89PNG\r\n\x1a\n"
-        + chunk(b"IHDR", header)
-        + chunk(b"IDAT", zlib.compress(raw, 6))
-        + chunk(b"IEND", b"")
-    )
 
 
 if __name__ == "__main__":
