@@ -13,6 +13,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[test,ray,experiments]'
 	@bash scripts/ensure-render-libs.sh
 	@bash scripts/ensure-chromium.sh
+	@bash scripts/ensure-iproute2.sh
 	@touch $(STAMP)
 
 install: $(STAMP)

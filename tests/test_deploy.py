@@ -524,22 +524,51 @@ def test_tc_netem_refuses_without_tc_an_interface_or_a_scenario(tmp_path: Path) 
 
 # ------------------------------------------------------------------------------------------------ slow: delay
 class DelayProxy:
-    """A TCP proxy on loopback that holds every chunk of bytes for ``delay`` seconds each way: a
-    transport-level delay in user space (this kernel has no netem). The TCP handshake itself is not
-    delayed, so a real link adds one round trip before TLS starts."""
+    """A TCP proxy that holds every chunk of bytes for ``delay`` seconds each way: a transport-level
+    delay in user space (this kernel has no netem). The TCP handshake itself is not delayed, so a real
+    link adds one round trip before TLS starts.
 
-    def __init__(self, target_port: int, delay: float) -> None:
-        self.port = int(free_loopback_endpoint().rsplit(":", 1)[1])
+    By default it listens on a free loopback port and forwards to ``target_port`` on loopback;
+    ``host``/``port`` and ``target_host`` place it elsewhere, and ``enter`` runs first on the proxy's own
+    thread (``tests/test_two_hosts.py`` uses it to move that thread into a network namespace, so that the
+    proxy's sockets live there)."""
+
+    def __init__(
+        self,
+        target_port: int,
+        delay: float,
+        *,
+        host: str = "127.0.0.1",
+        port: int | None = None,
+        target_host: str | None = None,
+        enter: Callable[[], None] | None = None,
+    ) -> None:
+        self.port = int(free_loopback_endpoint().rsplit(":", 1)[1]) if port is None else port
+        self.host, self.target_host = host, host if target_host is None else target_host
         self.target_port, self.delay = target_port, delay
+        self._enter = enter
+        self._error: BaseException | None = None
         self.loop = asyncio.new_event_loop()
         self._ready = threading.Event()
         self._thread = threading.Thread(target=self._run, name="delay-proxy", daemon=True)
         self._thread.start()
         assert self._ready.wait(10)
+        if self._error is not None:
+            self.loop.close()
+            raise RuntimeError(f"the delay proxy could not start: {self._error}") from self._error
 
     def _run(self) -> None:
-        asyncio.set_event_loop(self.loop)
-        self.server = self.loop.run_until_complete(asyncio.start_server(self._handle, "127.0.0.1", self.port))
+        try:
+            if self._enter is not None:
+                self._enter()
+            asyncio.set_event_loop(self.loop)
+            self.server = self.loop.run_until_complete(
+                asyncio.start_server(self._handle, self.host, self.port)
+            )
+        except BaseException as exc:  # reported by __init__, which waits for this
+            self._error = exc
+            self._ready.set()
+            return
         self._ready.set()
         self.loop.run_forever()
 
@@ -565,7 +594,7 @@ class DelayProxy:
             await sender
 
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        up_reader, up_writer = await asyncio.open_connection("127.0.0.1", self.target_port)
+        up_reader, up_writer = await asyncio.open_connection(self.target_host, self.target_port)
         await asyncio.gather(
             self._pipe(reader, up_writer), self._pipe(up_reader, writer), return_exceptions=True
         )
