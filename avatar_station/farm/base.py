@@ -4,8 +4,8 @@ An :class:`Evaluator` simulates a batch of grasp roll-outs: reach trajectories `
 ``dt``, then the grasp of a :class:`~common.sim.GraspTiming`, each roll-out with its own object pose
 ``(B, 6)``, in the scene of one target object. It answers one :class:`~common.sim.GraspResult` whose rows
 are the roll-outs in the order given. Physics is deterministic and a roll-out's outcome does not depend on
-the other roll-outs of its batch, so every backend (in-process, a pool of processes, later a Ray actor
-pool) returns bit-identical results for the same inputs.
+the other roll-outs of its batch, so every backend (in-process, a pool of processes, a pool of Ray
+actors) returns bit-identical results for the same inputs.
 
 Errors (all raised to the caller of :meth:`Evaluator.evaluate`):
 
@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import inspect
 import math
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Protocol, runtime_checkable
@@ -32,6 +33,10 @@ from common.sim import GraspResult, GraspSimulator, GraspTiming
 
 Array = NDArray[np.float64]
 SCENE_KINDS: tuple[str, ...] = ("floating", "arm")
+BACKENDS: tuple[str, ...] = ("process", "ray")
+_HOST_PORT = re.compile(
+    r"^(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9](?:[A-Za-z0-9.\-]*[A-Za-z0-9])?):(?P<port>[0-9]{1,5})$"
+)
 RESULT_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(GraspResult))
 
 
@@ -58,6 +63,12 @@ class FarmConfig:
     five; the others stand far from the grasp). ``start_timeout``: seconds a worker may take to start;
     ``chunk_timeout``: seconds one chunk of roll-outs may take before its worker is killed and replaced;
     ``max_attempts``: how often a chunk is tried on fresh workers before the batch fails.
+
+    ``backend``: ``"process"`` (spawned worker processes on this host; ``workers = 0`` simulates in this
+    process) or ``"ray"`` (one Ray actor per worker, on a Ray cluster: :mod:`.ray_backend`, the ``ray``
+    extra). ``ray_address`` (Ray only; see :func:`check_ray_address`): ``None`` or ``"local"`` starts a
+    private Ray instance in this process with ``workers`` CPUs; ``"auto"`` joins the cluster this host is a
+    node of; ``"host:port"`` joins the cluster whose head (GCS) listens there.
     """
 
     workers: int = 2
@@ -68,6 +79,8 @@ class FarmConfig:
     start_timeout: float = 120.0
     chunk_timeout: float = 600.0
     max_attempts: int = 3
+    backend: str = "process"
+    ray_address: str | None = None
 
     def __post_init__(self) -> None:
         for name, low in (("workers", 0), ("nthread", 1), ("max_attempts", 1), ("seed", 0)):
@@ -80,12 +93,40 @@ class FarmConfig:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ValueError(f"FarmConfig.{name} must be a positive number of seconds, got {value!r}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"FarmConfig.backend must be one of {BACKENDS}, got {self.backend!r}")
+        if self.backend == "ray" and self.workers < 1:
+            raise ValueError("FarmConfig.workers must be >= 1 with backend 'ray' (one Ray actor per worker)")
+        if self.ray_address is not None:
+            check_ray_address(self.ray_address, "FarmConfig.ray_address")
+            if self.backend != "ray":
+                raise ValueError(
+                    f"FarmConfig.ray_address is set ({self.ray_address!r}) but backend is {self.backend!r}; "
+                    "set backend = 'ray' or drop the address"
+                )
+
+
+def check_ray_address(address: object, field: str = "ray_address") -> str:
+    """``address`` if it is a Ray address the farm accepts, else ``ValueError`` naming ``field``:
+    ``"local"``, ``"auto"``, or ``"host:port"`` (a host name, IPv4 address or bracketed IPv6 address, and
+    the head's GCS port, 1–65535). Ray Client addresses (``ray://``) are refused: the farm is a driver on a
+    node of the cluster, not a remote client."""
+    if isinstance(address, str) and address in ("local", "auto"):
+        return address
+    match = _HOST_PORT.match(address) if isinstance(address, str) else None
+    if match is None or not 1 <= int(match["port"]) <= 65535:
+        raise ValueError(
+            f"{field} must be 'local', 'auto' or 'host:port' (the head node's GCS address, e.g. "
+            f"'10.0.0.5:6379'), got {address!r}"
+        )
+    return address
 
 
 @dataclass(frozen=True)
 class WorkerHealth:
     """One worker as last seen: its process id, whether it is alive and ready, how often it was replaced,
-    its seed, the scenes it holds (``"target/kind"``) and the roll-outs it ran since it started."""
+    its seed, the scenes it holds (``"target/kind"``), the roll-outs it ran since it started, and (Ray)
+    the id of the cluster node that hosts it."""
 
     index: int
     pid: int | None
@@ -96,6 +137,7 @@ class WorkerHealth:
     seed: int
     scenes: tuple[str, ...] = ()
     rollouts: int = 0
+    node: str | None = None
 
 
 @dataclass(frozen=True)
@@ -206,6 +248,21 @@ def split(batch_size: int, parts: int) -> list[tuple[int, int]]:
         bounds.append((start, stop))
         start = stop
     return bounds
+
+
+def remote_error(error: tuple[bool, str, str, str, int], chunk: tuple[int, int]) -> Exception:
+    """The exception to raise for a worker's error report ``(is_value_error, type name, message, remote
+    traceback, worker index)`` on the roll-outs ``chunk`` = ``(start, stop)``: ``ValueError`` for bad
+    input found by the worker, :class:`WorkerError` for anything else, the remote traceback as a note."""
+    is_value_error, kind, message, remote_traceback, index = error
+    where = f"farm worker {index}, roll-outs {chunk[0]}..{chunk[1] - 1}"
+    exc: Exception
+    if is_value_error:
+        exc = ValueError(f"{message} ({where})")
+    else:
+        exc = WorkerError(f"{kind}: {message} ({where})")
+    exc.add_note(f"remote traceback:\n{remote_traceback}")
+    return exc
 
 
 def result_arrays(result: GraspResult) -> dict[str, np.ndarray]:

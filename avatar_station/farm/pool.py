@@ -46,10 +46,10 @@ from avatar_station.farm.base import (
     FarmConfig,
     FarmError,
     FarmHealth,
-    WorkerError,
     WorkerHealth,
     check_batch,
     merge_results,
+    remote_error,
     split,
 )
 from common.sim import GraspResult, GraspTiming
@@ -187,7 +187,7 @@ class ProcessFarm:
         if run.fatal is not None:
             raise run.fatal
         if run.errors:
-            raise _remote_error(run.errors[min(run.errors)], run.chunks[min(run.errors)])
+            raise remote_error(run.errors[min(run.errors)], run.chunks[min(run.errors)])
         return merge_results([r for r in run.results if r is not None])
 
     def health(self, timeout: float = HEALTH_TIMEOUT) -> FarmHealth:
@@ -438,19 +438,6 @@ class ProcessFarm:
             rollouts=self._rollouts,
             restarts=self._restarts,
         )
-
-
-def _remote_error(error: tuple[bool, str, str, str, int], chunk: tuple[int, int]) -> Exception:
-    """The exception to raise for a worker's error report."""
-    is_value_error, kind, message, remote_traceback, index = error
-    where = f"farm worker {index}, roll-outs {chunk[0]}..{chunk[1] - 1}"
-    exc: Exception
-    if is_value_error:
-        exc = ValueError(f"{message} ({where})")
-    else:
-        exc = WorkerError(f"{kind}: {message} ({where})")
-    exc.add_note(f"remote traceback:\n{remote_traceback}")
-    return exc
 
 
 def _close_ref(ref: weakref.ref[ProcessFarm]) -> None:
