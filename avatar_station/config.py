@@ -15,8 +15,9 @@
     token = ""                         # bearer token for state-changing endpoints
 
     [farm]
-    workers = 2                        # simulation worker processes (0: in this process)
-    backend = "process"                # "process" | "ray"
+    workers = 2                        # simulation workers (process backend: 0 simulates in this process)
+    backend = "process"                # "process" (workers on this host) | "ray" (Ray actors; .[ray] extra)
+    # ray_address = "auto"             # backend "ray" only: "local" (the default), "auto" or "host:port"
 
     [world]                            # the simulated remote world (stands in for the robot)
     scene = "floating"
@@ -37,7 +38,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from common.service import HttpSettings
 from common.zenoh_config import AVATAR_ENDPOINT, ZenohSettings
@@ -54,12 +55,38 @@ class AvatarHttp(HttpSettings):
 
 
 class FarmSettings(BaseModel):
+    """The robot farm (``avatar_station.farm.FarmConfig``): how many workers, and where they run.
+
+    ``backend = "process"`` spawns ``workers`` simulation processes on this host (0: simulate in the
+    daemon's process). ``backend = "ray"`` runs one Ray actor per worker (at least one) on a Ray cluster
+    and needs the ``ray`` extra; ``ray_address`` says which: unset or ``"local"`` starts a private Ray
+    instance with ``workers`` CPUs, ``"auto"`` joins the cluster this host is a node of, ``"host:port"``
+    joins the cluster whose head listens there (docs/deploy-ray.md)."""
+
     model_config = ConfigDict(extra="forbid")
 
     workers: Annotated[int, Field(ge=0, le=256)] = 2
     backend: Literal["process", "ray"] = "process"
     ray_address: str | None = None
     seed: Annotated[int, Field(ge=0, lt=2**31)] = 0
+
+    @field_validator("backend")
+    @classmethod
+    def _ray_needs_workers(cls, backend: str, info: ValidationInfo) -> str:
+        if backend == "ray" and info.data.get("workers") == 0:
+            raise ValueError("backend 'ray' needs workers >= 1 (one Ray actor per worker)")
+        return backend
+
+    @field_validator("ray_address")
+    @classmethod
+    def _ray_address(cls, address: str | None, info: ValidationInfo) -> str | None:
+        if address is None:
+            return None
+        if info.data.get("backend", "ray") != "ray":
+            raise ValueError("ray_address is only used with backend = 'ray'; set that or drop the address")
+        from avatar_station.farm.base import check_ray_address  # the farm's own rule (imports MuJoCo)
+
+        return check_ray_address(address, "ray_address")
 
 
 class WorldSettings(BaseModel):

@@ -106,8 +106,13 @@ class Pipeline:
 
     def start(self) -> Pipeline:
         if self.evaluator is None:
+            farm = self.farm_settings
             cfg = FarmConfig(
-                workers=self.farm_settings.workers, scene=self.world.scene, seed=self.farm_settings.seed
+                workers=farm.workers,
+                scene=self.world.scene,
+                seed=farm.seed,
+                backend=farm.backend,
+                ray_address=farm.ray_address,
             )
             self.evaluator = open_evaluator(cfg)
         return self
