@@ -282,6 +282,7 @@ def site_access_control(
     far_site: list[str],
     local: str | None = None,
     interfaces: list[str] | None = None,
+    relay_stats: str | None = None,
 ) -> AccessControl:
     """The ACL of one site's router (DESIGN §1), deny by default.
 
@@ -291,7 +292,9 @@ def site_access_control(
     ``sends``. Each side also hears of the other's subscriptions (so its publishers see a match) and
     receives what it subscribed to. ``local`` (e.g. ``mmt/input/**``) is open between this site's stations
     only, so local keys never cross. ``interfaces`` further restricts the stations to links on these
-    local interfaces.
+    local interfaces. ``relay_stats`` (``mmt/netem/stats``) lets the far site answer queries there and
+    the stations ask: the netem relay's counters, which it serves as a queryable in each domain; nothing
+    else is served or asked across.
     """
     mine, far = "site-stations", "far-site"
     subjects = [
@@ -312,6 +315,13 @@ def site_access_control(
         rule("far-site-receive", far, "egress", PUBLISH, sends),
         rule("far-site-hear-subscribers", far, "egress", SUBSCRIBE, receives),
     ]
+    if relay_stats is not None:
+        rules += [
+            rule("stations-query-relay", mine, "ingress", ("query",), relay_stats),
+            rule("stations-hear-relay", mine, "egress", ("declare_queryable", "reply"), relay_stats),
+            rule("far-site-serve-stats", far, "ingress", ("declare_queryable", "reply"), relay_stats),
+            rule("far-site-stats-queries", far, "egress", ("query",), relay_stats),
+        ]
     if local is not None:
         rules.append(
             AclRule(

@@ -236,6 +236,7 @@ def test_router_configs_load_and_say_what_the_design_asks(hosts: Hosts, tmp_path
         stations=[f"mmt-{site}-station"],
         far_site=[f"mmt-{other}-router", "mmt-netem"],
         local=f"mmt/{site}/**",
+        relay_stats=keys.NETEM_STATS,
     )
     assert get("access_control") == _zenoh_acl(expected.zenoh_json())
 

@@ -25,12 +25,17 @@ by the certificate common name of the far end (``mmt-input-router`` / ``mmt-avat
 the client certificate checked there would be nothing to match. ``tests/test_security.py`` shows the
 refusals (another CA, another name).
 
-And the same across the moon's delay (1.3 s each way; the deploy files' router timeouts and the
+The relay layout too: the routers not linked (the connect endpoint removed, as ``deploy/README.md``
+says), the netem relay from ``deploy/config/netem.toml`` (scenario ``moon``) at the operator site as a
+client of both routers; the relay's counters answer a query on ``mmt/netem/stats`` made with each site's
+station certificate through that site's router (the routers' ACL allows exactly that query across).
+
+And the routers linked across the moon's delay (1.3 s each way; the deploy files' router timeouts and the
 stations' custody timers are written for D = 1.35 s): with ``tc netem`` on both veth ends
 (``deploy/tc-netem.sh``) where the kernel has the netem qdisc, else with a user-space TCP proxy in the
 remote namespace that holds every byte of the router link for that long each way
 (``tests/test_deploy.py``'s ``DelayProxy``). The TLS link with client certificates comes up through it
-(about 5 D), stays up for longer than a lease, and the job crosses with the timeouts as written.
+(in about 5 D) and the job crosses, with the timeouts as written.
 
 Needs root (network namespaces) and iproute2's ``ip``; skipped with the reason where namespaces cannot
 be made. HTTP requests and the proxy run on threads of this process moved into a namespace with
@@ -41,6 +46,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import json
 import os
 import re
 import secrets
@@ -57,6 +63,7 @@ from typing import Any
 
 import pytest
 
+from common import keys
 from input_station.scenario import http_json
 from netem.scenario import load_scenario
 from tests.test_deploy import DelayProxy
@@ -340,32 +347,35 @@ def _host_names(hosts: TwoHosts) -> dict[str, str]:
     return out
 
 
-def router_config(hosts: TwoHosts, site: str, certs: Path, dial_port: int | None = None) -> Path:
-    """deploy/zenoh/<site>-router.json5 with the certificate folder (and, through a proxy, the dialled
-    port) substituted."""
+def router_config(
+    hosts: TwoHosts, site: str, certs: Path, *, dial_port: int | None = None, linked: bool = True
+) -> Path:
+    """deploy/zenoh/<site>-router.json5 with the certificate folder substituted; through a proxy, the
+    operator site's router dials the proxy's port; in the relay layout it dials nothing (deploy/README.md:
+    "remove the connect endpoint")."""
     src = DEPLOY / "zenoh" / f"{site}-router.json5"
     replace = {"/etc/mmt/tls/": f"{certs}/", **_host_names(hosts)}
     text = _substitute(src.read_text(), replace, src.name)
-    if dial_port is not None and site == "input":  # the operator site's router is the one that dials
+    if site == "input":  # the operator site's router is the one that dials
         far = f"tls/{hosts.sites['avatar'].host}:{ROUTER_PORT}"
-        text = _substitute(text, {far: f"tls/{hosts.sites['avatar'].host}:{dial_port}"}, src.name)
+        if not linked:
+            text = _substitute(text, {f'endpoints: ["{far}"]': "endpoints: []"}, src.name)
+        elif dial_port is not None:
+            text = _substitute(text, {far: f"tls/{hosts.sites['avatar'].host}:{dial_port}"}, src.name)
     path = hosts.workdir / src.name
     path.write_text(text)
     return path
 
 
-def station_config(hosts: TwoHosts, site: str, certs: Path, token: str) -> Path:
-    """deploy/config/<site>-station.toml with the certificate and state folders substituted and an HTTP
-    token set (the install step of deploy/README.md)."""
-    src = DEPLOY / "config" / f"{site}-station.toml"
-    state = hosts.workdir / f"{site}-state"
+def daemon_config(hosts: TwoHosts, name: str, certs: Path, token: str) -> Path:
+    """deploy/config/<name>.toml (a station or the relay) with the certificate and state folders
+    substituted and, for a station, an HTTP token set (the install step of deploy/README.md)."""
+    src = DEPLOY / "config" / f"{name}.toml"
+    state = hosts.workdir / f"{name}-state"
     state.mkdir()
-    replace = {
-        "/etc/mmt/tls/": f"{certs}/",
-        f"/var/lib/mmt-{site}-station/": f"{state}/",
-        '\ntoken = ""': f'\ntoken = "{token}"',
-        **_host_names(hosts),
-    }
+    replace = {"/etc/mmt/tls/": f"{certs}/", f"/var/lib/mmt-{name}/": f"{state}/", **_host_names(hosts)}
+    if name.endswith("-station"):
+        replace['\ntoken = ""'] = f'\ntoken = "{token}"'
     path = hosts.workdir / src.name
     path.write_text(_substitute(src.read_text(), replace, src.name))
     return path
@@ -376,6 +386,37 @@ def _stated_delay() -> float:
     m = re.search(r"\bD = ([0-9.]+) s\b", (DEPLOY / "zenoh" / "input-router.json5").read_text())
     assert m
     return float(m[1])
+
+
+STATS_QUERY = """
+import json, sys
+from common.zenoh_config import TlsSettings, ZenohSettings, open_session
+certs, endpoint, name, key = sys.argv[1:]
+pem, key_file = f"{certs}/{name}.pem", f"{certs}/{name}.key"
+tls = TlsSettings(root_ca_certificate=f"{certs}/ca.pem", certificate=pem, private_key=key_file)
+session = open_session(ZenohSettings(mode="client", connect=[endpoint], tls=tls))
+replies = [r.ok.payload.to_bytes().decode() for r in session.get(key, timeout=10.0) if r.ok is not None]
+session.close()
+print(json.dumps(replies))
+"""
+"""A Zenoh query as one of a site's stations (its certificate), run inside that site's namespace: Zenoh's
+own threads would not follow this process's thread into it."""
+
+
+def query_as_station(hosts: TwoHosts, site: str, certs: Path, key: str) -> list[dict[str, Any]]:
+    """The JSON replies to a query on ``key`` from a client of ``site``'s router with the site's station
+    certificate."""
+    endpoint = f"tls/{hosts.sites[site].host}:{ROUTER_PORT}"
+    args = [str(certs), endpoint, f"{site}-station", key]
+    done = subprocess.run(
+        [hosts.ip, "netns", "exec", hosts.sites[site].netns, sys.executable, "-c", STATS_QUERY, *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    return [json.loads(r) for r in json.loads(done.stdout.strip().splitlines()[-1])]
 
 
 # ---------------------------------------------------------------------------------------------- delay
@@ -418,8 +459,13 @@ def _peer(address: str) -> str:
     return address.rpartition(":")[0].strip("[]")
 
 
-def run_job_across(hosts: TwoHosts, *, delay_scenario: str | None) -> None:
-    """Start both sites from the deploy files, run one job across, check the layout and a clean stop."""
+def run_job_across(hosts: TwoHosts, *, delay_scenario: str | None = None, relay: bool = False) -> None:
+    """Start both sites from the deploy files, run one job across, check the layout and a clean stop.
+
+    Routers linked (``relay=False``): the operator site's router dials the remote site's, through
+    ``delay_scenario``'s delay if given. Relay layout: the routers are not linked; the netem relay from
+    ``deploy/config/netem.toml`` runs at the operator site as a client of both routers.
+    """
     certs = make_certs(hosts)
     token = secrets.token_urlsafe(24)
     dial_port = None if delay_scenario is None else apply_delay(hosts, delay_scenario)
@@ -428,17 +474,23 @@ def run_job_across(hosts: TwoHosts, *, delay_scenario: str | None) -> None:
     # The order of the systemd units: the far router first (the operator site's router dials it), each
     # station after its own router.
     for site in ("avatar", "input"):
-        hosts.start(site, "router", [*router, str(router_config(hosts, site, certs, dial_port))])
+        config = router_config(hosts, site, certs, dial_port=dial_port, linked=not relay)
+        hosts.start(site, "router", [*router, str(config)])
         hosts.wait_until(lambda site=site: hosts.listening(site, ROUTER_PORT), 60.0, f"the {site} router")
-        script, module = f"{site}-station", f"{site}_station"
-        config = station_config(hosts, site, certs, token)
-        hosts.start(site, "station", [*_daemon_command(script, module), "--config", str(config)])
+        config = daemon_config(hosts, f"{site}-station", certs, token)
+        hosts.start(
+            site, "station", [*_daemon_command(f"{site}-station", f"{site}_station"), "--config", str(config)]
+        )
+    if relay:
+        config = daemon_config(hosts, "netem", certs, token)
+        hosts.start("input", "netem", [*_daemon_command("netem", "netem"), "--config", str(config)])
     for site in ("avatar", "input"):
         health = hosts.wait_until(
             lambda site=site: hosts.http(site, "GET", "/health"), STARTUP, f"the {site} station's HTTP API"
         )
         assert health["status"] == "ok"
-    # Heartbeats cross both ways: the routers linked (their link comes up in about 5 D through a delay).
+    # Heartbeats cross both ways: the routers linked (their link comes up in about 5 D through a delay),
+    # or the relay joined both sites.
     hosts.wait_until(
         lambda: all(hosts.http(site, "GET", "/health")["peer"]["reachable"] for site in SITES),
         60.0 + 20 * d,
@@ -457,8 +509,26 @@ def run_job_across(hosts: TwoHosts, *, delay_scenario: str | None) -> None:
     assert at_avatar["state"] == "succeeded" and at_avatar["job_id"] == job_id, at_avatar
     assert hosts.http("input", "GET", "/health")["awaiting_ack"] == 0
 
-    # The layout, from each namespace's socket table: stations talk only to their own site's router;
-    # the one link between the namespaces is router to router (through the proxy when there is one).
+    check_layout(hosts, dial_port=dial_port, relay=relay)
+    if relay:  # the relay's counters, asked for at each site through that site's router and its ACL
+        for site in SITES:
+            (stats,) = query_as_station(hosts, site, certs, keys.NETEM_STATS)
+            assert stats["scenario"] == "moon" and stats["up"]["delivered"] >= 1, stats
+    order = [
+        "input-station",
+        "avatar-station",
+        *(["input-netem"] if relay else []),
+        "input-router",
+        "avatar-router",
+    ]
+    codes = {key: hosts.stop(key) for key in order}
+    assert codes == dict.fromkeys(codes, 0), hosts.log_tails()
+
+
+def check_layout(hosts: TwoHosts, *, dial_port: int | None, relay: bool) -> None:
+    """The layout, from each namespace's socket table: each station talks only to its own site's router;
+    what crosses between the namespaces is the router link (through the proxy when there is one) or,
+    in the relay layout, the relay's session with the remote router."""
     far_port = dial_port or ROUTER_PORT
     inp, av = hosts.sites["input"], hosts.sites["avatar"]
     in_conns, av_conns = hosts.connections("input"), hosts.connections("avatar")
@@ -472,20 +542,19 @@ def run_job_across(hosts: TwoHosts, *, delay_scenario: str | None) -> None:
     }
     assert zenoh_peers["input-station"] == {f"{inp.address}:{ROUTER_PORT}"}, zenoh_peers
     assert zenoh_peers["avatar-station"] == {f"{av.address}:{ROUTER_PORT}"}, zenoh_peers
-    assert zenoh_peers["input-router"] == {f"{av.address}:{far_port}"}, zenoh_peers
+    if relay:
+        assert zenoh_peers["input-router"] == set(), zenoh_peers
+        assert zenoh_peers["input-netem"] == {f"{inp.address}:{ROUTER_PORT}", f"{av.address}:{ROUTER_PORT}"}
+    else:
+        assert zenoh_peers["input-router"] == {f"{av.address}:{far_port}"}, zenoh_peers
     served = {
         _peer(peer)
         for local, peer in av_conns.get(hosts.procs["avatar-router"].pid, [])
         if local.endswith(f":{ROUTER_PORT}")
     }
-    # Its own station, and the input router across the veth (or the proxy in this namespace for it).
+    # Its own station, and the far site across the veth (or the proxy in this namespace for it).
     expected = {av.address} if dial_port else {inp.address, av.address}
     assert served == expected, served
-
-    codes = {
-        key: hosts.stop(key) for key in ("input-station", "avatar-station", "input-router", "avatar-router")
-    }
-    assert codes == dict.fromkeys(codes, 0), hosts.log_tails()
 
 
 # ---------------------------------------------------------------------------------------------- the tests
@@ -499,3 +568,9 @@ def test_a_job_crosses_two_hosts_over_the_moon_delay_with_the_timeouts_as_writte
     two_hosts: TwoHosts,
 ) -> None:
     run_job_across(two_hosts, delay_scenario="moon")
+
+
+def test_a_job_crosses_two_hosts_through_the_netem_relay_between_unlinked_routers(
+    two_hosts: TwoHosts,
+) -> None:
+    run_job_across(two_hosts, relay=True)

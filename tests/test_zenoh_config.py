@@ -11,6 +11,7 @@ import zenoh
 
 from common import settings
 from common.zenoh_config import (
+    AccessControl,
     TlsSettings,
     ZenohSettings,
     build_config,
@@ -292,3 +293,30 @@ def test_certificate_subjects_need_tls() -> None:
     )
     (subject,) = json.loads(build_config(s).get_json("access_control/subjects"))
     assert subject["interfaces"] == ["lo"] and subject["cert_common_names"] is None
+
+
+def test_the_relay_stats_rules_open_one_query_key_and_nothing_else() -> None:
+    def acl(relay_stats: str | None) -> AccessControl:
+        return site_access_control(
+            sends="mmt/up/**",
+            receives="mmt/down/**",
+            stations=["mmt-input-station"],
+            far_site=["mmt-netem"],
+            relay_stats=relay_stats,
+        )
+
+    plain, with_stats = acl(None), acl("mmt/netem/stats")
+    extra = [r for r in with_stats.rules if r not in plain.rules]
+    assert {r.id for r in extra} == {
+        "stations-query-relay",
+        "stations-hear-relay",
+        "far-site-serve-stats",
+        "far-site-stats-queries",
+    }
+    assert all(r.key_exprs == ["mmt/netem/stats"] and len(r.flows) == 1 for r in extra)
+    # Stations ask and hear answers; the far site serves and is asked: never the other way round.
+    by_id = {r.id: (r.subjects, r.flows[0], set(r.messages)) for r in extra}
+    assert by_id["stations-query-relay"] == (["site-stations"], "ingress", {"query"})
+    assert by_id["far-site-stats-queries"] == (["far-site"], "egress", {"query"})
+    assert by_id["far-site-serve-stats"] == (["far-site"], "ingress", {"declare_queryable", "reply"})
+    assert not any("put" in r.messages or "declare_subscriber" in r.messages for r in extra)
