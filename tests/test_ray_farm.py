@@ -1,0 +1,359 @@
+"""The Ray farm on a real two-node Ray cluster: bit for bit as in process, spread over both nodes, through
+actor deaths, refusing use after close.
+
+The cluster is started once for the module with Ray's own CLI: ``ray start --head --block`` and a second
+``ray start --address=… --block`` joined to it, one CPU each, on loopback, with a private temp dir and a
+fresh authentication token, each CLI in its own session. Teardown stops them with SIGTERM (``--block``
+then stops what it started), SIGKILLs by pid whatever of those two sessions is still alive, and checks
+that nothing of them is left. It never runs ``ray stop``, which would stop every Ray on the machine.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+import secrets
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+from avatar_station import pipeline as pipeline_module
+from avatar_station.config import AvatarConfig
+from avatar_station.farm import (
+    FarmClosedError,
+    FarmConfig,
+    InProcessEvaluator,
+    RayFarm,
+    RayUnavailableError,
+    open_evaluator,
+)
+from avatar_station.pipeline import Pipeline
+from avatar_station.robot import SimulatedRobot
+from avatar_station.store import JobStore
+from common import dmp
+from common.operator import scripted_demo, split_demo
+from common.scene import OBJECTS
+from common.settings import SettingsError, parse_toml
+from tests.test_farm import Demo, _assert_identical, _batch, _learning_costs
+
+BOX = OBJECTS["box"].default_pose
+START_TIMEOUT = 120.0  # seconds for a node to come up on a loaded 2-core machine
+STOP_TIMEOUT = 30.0
+
+
+@dataclasses.dataclass
+class Cluster:
+    """A running two-node cluster: the head's GCS address and the ``ray start`` processes (head first)."""
+
+    address: str
+    nodes: list[subprocess.Popen[bytes]]
+    temp_dir: Path
+
+    def logs(self) -> str:
+        return "\n".join(
+            f"--- {p.name}\n{p.read_text(errors='replace')[-3000:]}"
+            for p in sorted(self.temp_dir.glob("*.log"))
+        )
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _ray_cli() -> list[str]:
+    """The ``ray`` console script installed beside this interpreter, else the same entry point run by it."""
+    script = Path(sys.executable).with_name("ray")
+    if script.exists():
+        return [str(script)]
+    return [sys.executable, "-c", "from ray.scripts.scripts import main; main()"]
+
+
+def _session_processes(sessions: set[int]) -> list[tuple[int, str]]:
+    """Live (not zombie) processes whose session id is one of ``sessions``: what our CLIs started."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:
+            continue
+        name = stat[stat.index("(") + 1 : stat.rindex(")")]
+        state, _ppid, _pgrp, session = stat[stat.rindex(")") + 2 :].split()[:4]
+        if int(session) in sessions and state != "Z":
+            found.append((int(entry.name), name))
+    return found
+
+
+def _start_node(
+    args: list[str], log: Path, env: dict[str, str], cluster: Cluster, wait_for_port: int | None
+) -> None:
+    with log.open("wb") as out:
+        process = subprocess.Popen(
+            [*_ray_cli(), "start", *args],
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            env=env,
+            start_new_session=True,
+        )
+    cluster.nodes.append(process)
+    if wait_for_port is None:
+        return
+    end = time.monotonic() + START_TIMEOUT
+    while True:
+        if process.poll() is not None:
+            raise RuntimeError(f"ray start --head exited with {process.returncode}:\n{cluster.logs()}")
+        with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", wait_for_port), 0.5):
+            return
+        if time.monotonic() > end:
+            raise RuntimeError(f"the head's GCS did not listen within {START_TIMEOUT} s:\n{cluster.logs()}")
+        time.sleep(0.2)
+
+
+def _stop(cluster: Cluster) -> list[tuple[int, str]]:
+    """SIGTERM the CLIs (worker node first), then SIGKILL by pid what is left of their sessions; what
+    survives (nothing, or the assertion below fails)."""
+    sessions = {p.pid for p in cluster.nodes}
+    for process in reversed(cluster.nodes):
+        if process.poll() is None:
+            process.send_signal(signal.SIGTERM)
+            try:
+                process.wait(STOP_TIMEOUT)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait(STOP_TIMEOUT)
+    end = time.monotonic() + STOP_TIMEOUT
+    while (left := _session_processes(sessions)) and time.monotonic() < end:
+        for pid, _name in left:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        time.sleep(0.2)
+    return _session_processes(sessions)
+
+
+@pytest.fixture(scope="module")
+def ray_module() -> ModuleType:
+    return pytest.importorskip("ray", reason="Ray is not installed (the ray extra: pip install -e '.[ray]')")
+
+
+@pytest.fixture(scope="module")
+def cluster(ray_module: ModuleType) -> Iterator[Cluster]:
+    temp_dir = Path(tempfile.mkdtemp(prefix="mmt-ray-"))  # short: Ray's unix socket paths live under it
+    token = secrets.token_hex(32)
+    env = {k: v for k, v in os.environ.items() if k not in ("RAY_ADDRESS", "RAY_AUTH_TOKEN_PATH")}
+    env.update(RAY_AUTH_TOKEN=token, RAY_USAGE_STATS_ENABLED="0")
+    port = _free_port()
+    cluster = Cluster(f"127.0.0.1:{port}", [], temp_dir)
+    common = [
+        "--block",
+        "--num-cpus=1",
+        "--node-ip-address=127.0.0.1",
+        f"--temp-dir={temp_dir}",
+        "--disable-usage-stats",
+        "--include-log-monitor=false",
+        "--object-store-memory=150000000",
+        "--min-worker-port=0",  # 0 and 0: workers take ports the OS picks (two raylets share this host)
+        "--max-worker-port=0",
+    ]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("RAY_AUTH_TOKEN", token)  # this process is the driver: it needs the cluster's token
+        mp.delenv("RAY_AUTH_TOKEN_PATH", raising=False)
+        mp.delenv("RAY_ADDRESS", raising=False)
+        try:
+            head = [
+                "--head",
+                f"--port={port}",
+                "--include-dashboard=false",
+                f"--ray-client-server-port={_free_port()}",
+                f"--dashboard-agent-listen-port={_free_port()}",
+            ]
+            _start_node([*head, *common], temp_dir / "head.log", env, cluster, port)
+            worker = [f"--address={cluster.address}", f"--dashboard-agent-listen-port={_free_port()}"]
+            _start_node([*worker, *common], temp_dir / "worker.log", env, cluster, None)
+            yield cluster
+        finally:
+            left = _stop(cluster)
+            shutil.rmtree(temp_dir, ignore_errors=True)
+            assert not left, f"Ray processes outlived the cluster's teardown: {left}"
+
+
+@pytest.fixture(scope="module")
+def demo() -> Demo:
+    reach, timing = split_demo(scripted_demo("box", BOX))
+    return Demo(dmp.fit(reach.times, reach.poses), timing)
+
+
+@pytest.fixture(scope="module")
+def local() -> Iterator[InProcessEvaluator]:
+    with InProcessEvaluator() as e:
+        yield e
+
+
+@pytest.fixture(scope="module")
+def farm(cluster: Cluster) -> Iterator[RayFarm]:
+    config = FarmConfig(
+        workers=2, seed=7, backend="ray", ray_address=cluster.address, start_timeout=START_TIMEOUT
+    )
+    evaluator = open_evaluator(config)
+    assert isinstance(evaluator, RayFarm)
+    try:
+        yield evaluator
+    finally:
+        evaluator.close()
+
+
+# ---------------------------------------------------------------------------------------------- no cluster
+def test_the_ray_backend_is_configured_and_validated_clearly() -> None:
+    assert FarmConfig().backend == "process" and FarmConfig().ray_address is None
+    cases = [
+        ({"backend": "dask"}, "backend must be one of"),
+        ({"backend": "ray", "workers": 0}, "workers must be >= 1 with backend 'ray'"),
+        ({"backend": "ray", "ray_address": "ray://head:10001"}, "'local', 'auto' or 'host:port'"),
+        ({"backend": "ray", "ray_address": "head:70000"}, "'local', 'auto' or 'host:port'"),
+        ({"backend": "process", "ray_address": "auto"}, "backend is 'process'"),
+    ]
+    for kwargs, message in cases:
+        with pytest.raises(ValueError, match=message):
+            FarmConfig(**kwargs)  # type: ignore[arg-type]
+    for address in ("local", "auto", "10.0.0.5:6379", "head.example:6379", "[::1]:6379"):
+        assert FarmConfig(backend="ray", ray_address=address).ray_address == address
+
+
+def test_the_avatar_settings_choose_the_ray_backend_and_its_address(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``[farm]`` in the daemon's TOML: validated with the field named, and handed to the farm as is."""
+    text = '[farm]\nworkers = 3\nbackend = "ray"\nray_address = "10.0.0.5:6379"\n'
+    config = parse_toml(AvatarConfig, text, "avatar.toml")
+    opened: list[FarmConfig] = []
+
+    def fake_open(cfg: FarmConfig) -> InProcessEvaluator:
+        opened.append(cfg)
+        return InProcessEvaluator(FarmConfig(workers=0))
+
+    monkeypatch.setattr(pipeline_module, "open_evaluator", fake_open)
+    store = JobStore(tmp_path / "jobs.sqlite")
+    pipeline = Pipeline(
+        store=store,
+        robot=SimulatedRobot(config.world),
+        farm=config.farm,
+        world=config.world,
+        settings=config.pipeline,
+        notify=lambda rec: None,
+    ).start()
+    pipeline.close()
+    store.close()
+    assert [(c.backend, c.ray_address, c.workers) for c in opened] == [("ray", "10.0.0.5:6379", 3)]
+    bad = {
+        '[farm]\nbackend = "ray"\nworkers = 0\n': "farm.backend: .*workers >= 1",
+        '[farm]\nray_address = "auto"\n': "farm.ray_address: .*only used with backend = 'ray'",
+        '[farm]\nbackend = "ray"\nray_address = "ray://head:10001"\n': "farm.ray_address: .*'host:port'",
+        '[farm]\nbackend = "dask"\n': "farm.backend",
+    }
+    for text, message in bad.items():
+        with pytest.raises(SettingsError, match=message):
+            parse_toml(AvatarConfig, text, "avatar.toml")
+
+
+def test_without_ray_installed_the_ray_backend_says_how_to_get_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Before any Ray connection of this module: ``import ray`` is made to fail, as without the extra."""
+    monkeypatch.setitem(sys.modules, "ray", None)
+    with pytest.raises(RayUnavailableError, match=r"pip install .*\[ray\]"):
+        open_evaluator(FarmConfig(backend="ray", workers=1))
+
+
+# -------------------------------------------------------------------------------------- on the cluster
+def test_the_actors_are_spread_over_both_nodes(farm: RayFarm, ray_module: ModuleType) -> None:
+    nodes = [n for n in ray_module.nodes() if n["Alive"]]
+    assert len(nodes) == 2, nodes
+    assert sorted(farm.nodes) == sorted(n["NodeID"] for n in nodes)  # one actor on each node
+    health = farm.health()
+    assert health.ok and health.backend.startswith("ray (127.0.0.1:")
+    assert [w.seed for w in health.workers] == [7, 8]
+    assert all(w.alive and w.ready and not w.busy and w.node for w in health.workers)
+    assert health.to_plain()["workers"][0]["node"] == farm.nodes[0]
+
+
+def test_ray_farm_equals_in_process_bit_for_bit(demo: Demo, farm: RayFarm, local: InProcessEvaluator) -> None:
+    trajectories, objects = _batch(demo, 7)
+    reference = local.evaluate("box", trajectories, demo.policy.dt, demo.timing, objects)
+    assert 0 < reference.success.sum() < 7  # a batch with both outcomes
+    _assert_identical(farm.evaluate("box", trajectories, demo.policy.dt, demo.timing, objects), reference)
+    assert _learning_costs(demo, farm) == _learning_costs(demo, local)
+    assert any("box/floating" in w.scenes for w in farm.health().workers)
+
+
+@pytest.mark.parametrize("how", ["ray.kill", "SIGKILL"])
+def test_an_actor_killed_mid_batch_is_replaced_and_its_rollouts_rerun(
+    demo: Demo, farm: RayFarm, local: InProcessEvaluator, ray_module: ModuleType, how: str
+) -> None:
+    undisturbed = _learning_costs(demo, local)
+    chunks: list[int] = []
+    farm.on_chunk_started = lambda index, pid: chunks.append(pid)
+    try:
+        assert _learning_costs(demo, farm) == undisturbed
+    finally:
+        farm.on_chunk_started = None
+    started: list[int] = []
+    killed: list[int] = []
+
+    def kill_once(index: int, pid: int) -> None:
+        started.append(pid)
+        if len(started) == 3:  # the first chunk of the second update: mid-way through the run
+            killed.append(pid)
+            if how == "ray.kill":
+                ray_module.kill(farm.actors[index], no_restart=True)
+            else:
+                os.kill(pid, signal.SIGKILL)  # both nodes run on this host
+
+    before = farm.health()
+    farm.on_chunk_started = kill_once
+    try:
+        disturbed = _learning_costs(demo, farm)
+    finally:
+        farm.on_chunk_started = None
+    assert disturbed == undisturbed
+    assert len(started) == len(chunks) + 1  # the lost chunk was run again, during the batch
+    health = farm.health()
+    assert len(killed) == 1 and killed[0] not in farm.pids
+    assert health.ok and health.restarts == before.restarts + 1
+    assert [w.seed for w in health.workers] == [7, 8]  # the replacement keeps its index's seed
+    assert sorted(farm.nodes) == sorted(w.node for w in before.workers)  # and takes the freed node's CPU
+
+
+def test_an_actor_that_raises_reports_to_the_caller_and_the_farm_lives_on(demo: Demo, farm: RayFarm) -> None:
+    trajectories, objects = _batch(demo, 4)
+    bad = trajectories.copy()
+    bad[3, 50:, 0] = 9.0  # leaves the scene: the actor's simulator refuses it
+    pids = farm.pids
+    with pytest.raises(ValueError, match="leave the scene") as info:
+        farm.evaluate("box", bad, demo.policy.dt, demo.timing, objects)
+    assert "roll-outs 2..3" in str(info.value) and any("Traceback" in n for n in info.value.__notes__)
+    with pytest.raises(ValueError, match="unknown object"):
+        farm.evaluate("teapot", trajectories, demo.policy.dt, demo.timing, objects)
+    assert farm.pids == pids
+    assert farm.evaluate("box", trajectories, demo.policy.dt, demo.timing, objects).fingers.shape == (4,)
+
+
+def test_after_close_the_farm_refuses_use(demo: Demo, farm: RayFarm, ray_module: ModuleType) -> None:
+    """Last on the module's farm: closing it kills its actors and ends the connection it opened."""
+    trajectories, objects = _batch(demo, 1)
+    farm.close()
+    farm.close()  # idempotent
+    with pytest.raises(FarmClosedError, match="closed"):
+        farm.evaluate("box", trajectories, demo.policy.dt, demo.timing, objects)
+    health = farm.health()
+    assert health.closed and not health.ok
+    assert not ray_module.is_initialized()
