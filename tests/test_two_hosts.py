@@ -338,13 +338,12 @@ def make_certs(hosts: TwoHosts) -> Path:
     return out
 
 
-def _host_names(hosts: TwoHosts) -> dict[str, str]:
-    """The deploy files' router endpoints as this test names the hosts (unchanged with /etc/netns)."""
-    out = {}
+def _rename_hosts(hosts: TwoHosts, text: str) -> str:
+    """The deploy files' router endpoints as this test names the hosts (unchanged with /etc/netns; a file
+    names one or both routers)."""
     for name, s in hosts.sites.items():
-        if s.host != HOSTS[name]:
-            out[f"tls/{HOSTS[name]}:{ROUTER_PORT}"] = f"tls/{s.host}:{ROUTER_PORT}"
-    return out
+        text = text.replace(f"tls/{HOSTS[name]}:{ROUTER_PORT}", f"tls/{s.host}:{ROUTER_PORT}")
+    return text
 
 
 def router_config(
@@ -354,8 +353,7 @@ def router_config(
     operator site's router dials the proxy's port; in the relay layout it dials nothing (deploy/README.md:
     "remove the connect endpoint")."""
     src = DEPLOY / "zenoh" / f"{site}-router.json5"
-    replace = {"/etc/mmt/tls/": f"{certs}/", **_host_names(hosts)}
-    text = _substitute(src.read_text(), replace, src.name)
+    text = _rename_hosts(hosts, _substitute(src.read_text(), {"/etc/mmt/tls/": f"{certs}/"}, src.name))
     if site == "input":  # the operator site's router is the one that dials
         far = f"tls/{hosts.sites['avatar'].host}:{ROUTER_PORT}"
         if not linked:
@@ -373,11 +371,11 @@ def daemon_config(hosts: TwoHosts, name: str, certs: Path, token: str) -> Path:
     src = DEPLOY / "config" / f"{name}.toml"
     state = hosts.workdir / f"{name}-state"
     state.mkdir()
-    replace = {"/etc/mmt/tls/": f"{certs}/", f"/var/lib/mmt-{name}/": f"{state}/", **_host_names(hosts)}
+    replace = {"/etc/mmt/tls/": f"{certs}/", f"/var/lib/mmt-{name}/": f"{state}/"}
     if name.endswith("-station"):
         replace['\ntoken = ""'] = f'\ntoken = "{token}"'
     path = hosts.workdir / src.name
-    path.write_text(_substitute(src.read_text(), replace, src.name))
+    path.write_text(_rename_hosts(hosts, _substitute(src.read_text(), replace, src.name)))
     return path
 
 
