@@ -37,9 +37,9 @@ remote namespace that holds every byte of the router link for that long each way
 (``tests/test_deploy.py``'s ``DelayProxy``). The TLS link with client certificates comes up through it
 (in about 5 D) and the job crosses, with the timeouts as written.
 
-Needs root (network namespaces) and iproute2's ``ip``; skipped with the reason where namespaces cannot
-be made. HTTP requests and the proxy run on threads of this process moved into a namespace with
-``setns(2)`` (a network namespace switch applies to the calling thread only).
+Needs root (network namespaces) and iproute2's ``ip`` and ``ss``; skipped with the reason where
+namespaces cannot be made. HTTP requests and the proxy run on threads of this process moved into a
+namespace with ``setns(2)`` (a network namespace switch applies to the calling thread only).
 """
 
 from __future__ import annotations
@@ -87,12 +87,13 @@ OPENSSL = shutil.which("openssl")
 pytestmark = pytest.mark.skipif(OPENSSL is None, reason="the openssl command line tool is needed")
 
 
-def _find_ip() -> str | None:
-    """iproute2's ``ip`` (``/usr/sbin`` is not on every root's PATH)."""
-    found = shutil.which("ip")
+def _find_tool(name: str) -> str | None:
+    """An iproute2 tool (``ip``, ``ss``, ``tc``) by absolute path (``/usr/sbin`` is not on every root's
+    PATH)."""
+    found = shutil.which(name)
     if found:
         return found
-    return next((p for p in ("/usr/sbin/ip", "/sbin/ip") if os.access(p, os.X_OK)), None)
+    return next((p for p in (f"/usr/sbin/{name}", f"/sbin/{name}") if os.access(p, os.X_OK)), None)
 
 
 def _enter_netns(name: str) -> None:
@@ -140,6 +141,7 @@ class TwoHosts:
     """Two namespaces linked by a veth pair, the daemons started in them, and their clean-up."""
 
     ip: str
+    ss: str
     workdir: Path
     run_id: str = field(default_factory=lambda: secrets.token_hex(3))
     sites: dict[str, Site] = field(default_factory=dict)
@@ -264,12 +266,12 @@ class TwoHosts:
         return executor.submit(http_json, method, url, body, token=token, timeout=10).result(30)
 
     def listening(self, site: str, port: int) -> bool:
-        done = self.run_ip("netns", "exec", self.sites[site].netns, "ss", "-Htln", f"sport = :{port}")
+        done = self.run_ip("netns", "exec", self.sites[site].netns, self.ss, "-Htln", f"sport = :{port}")
         return done.returncode == 0 and bool(done.stdout.strip())
 
     def connections(self, site: str) -> dict[int, list[tuple[str, str]]]:
         """Established TCP connections in the site's namespace, by process id: (local, peer)."""
-        done = self.run_ip("netns", "exec", self.sites[site].netns, "ss", "-Htnp", "state", "established")
+        done = self.run_ip("netns", "exec", self.sites[site].netns, self.ss, "-Htnp", "state", "established")
         assert done.returncode == 0, done.stderr
         out: dict[int, list[tuple[str, str]]] = {}
         for line in done.stdout.splitlines():
@@ -307,12 +309,10 @@ class TwoHosts:
 def two_hosts(tmp_path: Path) -> Iterator[TwoHosts]:
     if not hasattr(os, "geteuid") or os.geteuid() != 0:
         pytest.skip("network namespaces need root (ip netns add); run the test as root")
-    ip = _find_ip()
-    if ip is None:
-        pytest.skip("iproute2's ip is not installed (Debian: apt-get install iproute2)")
-    if shutil.which("ss") is None and not Path(ip).with_name("ss").exists():
-        pytest.skip("iproute2's ss is not installed (Debian: apt-get install iproute2)")
-    hosts = TwoHosts(ip=ip, workdir=tmp_path)
+    ip, ss = _find_tool("ip"), _find_tool("ss")
+    if ip is None or ss is None:
+        pytest.skip("iproute2's ip and ss are needed (Debian: apt-get install iproute2)")
+    hosts = TwoHosts(ip=ip, ss=ss, workdir=tmp_path)
     try:
         hosts.create()
         yield hosts
@@ -421,7 +421,7 @@ def query_as_station(hosts: TwoHosts, site: str, certs: Path, key: str) -> list[
 def apply_delay(hosts: TwoHosts, scenario: str) -> int | None:
     """Put the scenario's delay on the router link: ``tc netem`` on both veth ends where the kernel has
     it (returns None), else a delaying TCP proxy in the remote namespace (returns the port to dial)."""
-    env = {**os.environ, "MMT_PYTHON": sys.executable, "TC": str(Path(hosts.ip).with_name("tc"))}
+    env = {**os.environ, "MMT_PYTHON": sys.executable, "TC": _find_tool("tc") or "tc"}
     codes = []
     for s in hosts.sites.values():
         script = [str(DEPLOY / "tc-netem.sh"), "apply", s.veth, scenario]
