@@ -307,6 +307,23 @@ def put_when_matched(session: zenoh.Session, key: str, timeout: float) -> None:
     pub.undeclare()
 
 
+def deliver(session: zenoh.Session, key: str, arrived: Callable[[], object], timeout: float) -> bool:
+    """Put ``key`` once a subscriber is known, and again each second until ``arrived()``, as the stations'
+    retransmission does: a first put racing the far router's route set-up may be dropped on a loaded
+    machine, and this test is about what the ACL lets through, not about that race."""
+    pub = session.declare_publisher(key)
+    try:
+        deadline = time.monotonic() + timeout
+        assert wait_matching(pub, timeout), f"no subscriber to {key} became known"
+        while time.monotonic() < deadline:
+            pub.put(b"ok")
+            if poll(arrived, 1.0):
+                return True
+        return bool(arrived())
+    finally:
+        pub.undeclare()
+
+
 @pytest.fixture
 def routers(hosts: Hosts, tmp_path: Path) -> Iterator[dict[str, RouterProcess]]:
     procs = {site: RouterProcess(write_router(hosts, site, tmp_path)) for site in ("avatar", "input")}
@@ -327,16 +344,14 @@ def test_the_deploy_routers_link_over_mtls_carry_each_direction_and_refuse_the_o
     try:
         jobs, acks = Inbox(av, keys.JOB_REQUESTS), Inbox(inp, keys.JOB_ACKS)
         job_id = keys.new_job_id()
-        put_when_matched(inp, keys.job_request(job_id), 30.0)  # matching implies the routers linked
-        assert poll(lambda: jobs.has(keys.job_request(job_id)), 10.0)
-        put_when_matched(av, keys.job_ack(job_id), 10.0)
-        assert poll(lambda: acks.has(keys.job_ack(job_id)), 10.0)
+        # Matching implies the routers linked.
+        assert deliver(inp, keys.job_request(job_id), lambda: jobs.has(keys.job_request(job_id)), 30.0)
+        assert deliver(av, keys.job_ack(job_id), lambda: acks.has(keys.job_ack(job_id)), 30.0)
         # The avatar's certificate cannot inject jobs, even at its own site.
         forged = keys.job_request(keys.new_job_id())
         forger.put(forged, b"forged")
         control = keys.job_request(keys.new_job_id())
-        put_when_matched(inp, control, 10.0)
-        assert poll(lambda: jobs.has(control), 10.0)
+        assert deliver(inp, control, lambda: jobs.has(control), 30.0)
         time.sleep(0.3)  # absence cannot be awaited: the forged put had the same time again
         assert not jobs.has(forged)
     finally:
