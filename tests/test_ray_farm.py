@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import importlib.util
 import os
 import secrets
 import shutil
@@ -176,9 +177,12 @@ def cluster(ray_module: ModuleType) -> Iterator[Cluster]:
                 "--head",
                 f"--port={port}",
                 "--include-dashboard=false",
-                f"--ray-client-server-port={_free_port()}",
                 f"--dashboard-agent-listen-port={_free_port()}",
             ]
+            if importlib.util.find_spec("grpc") is not None:
+                # Ray Client's server (installed with ray[default] or ray[client]) would take port 10001;
+                # the plain ray package has none, and refuses the option.
+                head.append(f"--ray-client-server-port={_free_port()}")
             _start_node([*head, *common], temp_dir / "head.log", env, cluster, port)
             worker = [f"--address={cluster.address}", f"--dashboard-agent-listen-port={_free_port()}"]
             _start_node([*worker, *common], temp_dir / "worker.log", env, cluster, None)
