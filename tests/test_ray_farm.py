@@ -205,12 +205,24 @@ def local() -> Iterator[InProcessEvaluator]:
         yield e
 
 
+OPENING: dict[str, object] = {}  # what the farm fixture saw while opening the module's farm
+
+
+def _daemon_sigterm(signum: int, frame: object) -> None:
+    """Stands in for a daemon's SIGTERM handler (never called)."""
+
+
 @pytest.fixture(scope="module")
 def farm(cluster: Cluster) -> Iterator[RayFarm]:
     config = FarmConfig(
         workers=2, seed=7, backend="ray", ray_address=cluster.address, start_timeout=START_TIMEOUT
     )
-    evaluator = open_evaluator(config)
+    previous = signal.signal(signal.SIGTERM, _daemon_sigterm)
+    try:
+        evaluator = open_evaluator(config)
+        OPENING["sigterm"] = signal.getsignal(signal.SIGTERM)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     assert isinstance(evaluator, RayFarm)
     try:
         yield evaluator
@@ -288,6 +300,11 @@ def test_the_actors_are_spread_over_both_nodes(farm: RayFarm, ray_module: Module
     assert [w.seed for w in health.workers] == [7, 8]
     assert all(w.alive and w.ready and not w.busy and w.node for w in health.workers)
     assert health.to_plain()["workers"][0]["node"] == farm.nodes[0]
+
+
+def test_opening_the_farm_keeps_the_daemons_sigterm_handler(farm: RayFarm) -> None:
+    """``ray.init`` installs its own SIGTERM handler; the farm puts the daemon's back."""
+    assert OPENING["sigterm"] is _daemon_sigterm
 
 
 def test_ray_farm_equals_in_process_bit_for_bit(demo: Demo, farm: RayFarm, local: InProcessEvaluator) -> None:

@@ -33,12 +33,13 @@ import logging
 import os
 import random
 import secrets
+import signal
 import threading
 import time
 import traceback
 import weakref
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
@@ -153,12 +154,27 @@ def _connect(ray: ModuleType, address: str | None, num_cpus: int) -> None:
             else:
                 kwargs.update(address=wanted)
             try:
-                ray.init(**kwargs)
+                with _keeping_sigterm_handler():
+                    ray.init(**kwargs)
             except Exception as exc:
                 raise FarmError(f"cannot connect to Ray at {wanted!r}: {exc}") from exc
             _owned, _address = True, wanted
             logger.info("Ray farm: connected to %s", "a local Ray instance" if wanted == "local" else wanted)
         _users += 1
+
+
+@contextlib.contextmanager
+def _keeping_sigterm_handler() -> Iterator[None]:
+    """Put back the SIGTERM handler that ``ray.init`` replaces with its own (``sys.exit``) when called in
+    the main thread: the daemon's handler must keep deciding how the process stops (one shutdown event,
+    closing the farm on the way out)."""
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.getsignal(signal.SIGTERM) if main else None
+    try:
+        yield
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 def _private_token() -> None:
