@@ -33,6 +33,7 @@ from avatar_station.config import AvatarConfig
 from avatar_station.farm import (
     FarmClosedError,
     FarmConfig,
+    FarmError,
     InProcessEvaluator,
     RayFarm,
     RayUnavailableError,
@@ -366,6 +367,21 @@ def test_an_actor_that_raises_reports_to_the_caller_and_the_farm_lives_on(demo: 
         farm.evaluate("teapot", trajectories, demo.policy.dt, demo.timing, objects)
     assert farm.pids == pids
     assert farm.evaluate("box", trajectories, demo.policy.dt, demo.timing, objects).fingers.shape == (4,)
+
+
+def test_a_farm_the_cluster_cannot_place_fails_to_start_clearly(
+    cluster: Cluster, farm: RayFarm, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The module's farm holds both CPUs, so a second farm's actors can never be placed: each start-up
+    times out, is retried on a fresh actor, and the farm gives up with FarmError; the first farm and the
+    shared connection are untouched."""
+    config = FarmConfig(
+        workers=3, backend="ray", ray_address=cluster.address, start_timeout=1.0, max_attempts=2
+    )
+    with pytest.raises(FarmError, match="failed to start 2 times"):
+        RayFarm(config)
+    assert "3 actors need 3 CPUs but the cluster has 2" in caplog.text
+    assert farm.health().ok
 
 
 def test_after_close_the_farm_refuses_use(demo: Demo, farm: RayFarm, ray_module: ModuleType) -> None:
