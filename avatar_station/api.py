@@ -9,6 +9,9 @@ learns.
 - ``GET /jobs``: every job in arrival order with its queue position.
 - ``GET /jobs/{id}``: one job: state, updates, costs, fingers, timings, attempts, error.
 - ``GET /jobs/{id}/events``: its history.
+- ``GET /jobs/{id}/render``: a PNG strip of the job's deployed (or last planned) grasp, re-simulated
+  (:mod:`avatar_station.render`); 409 while the job has planned nothing, 503 when this host cannot draw.
+  Drawn in a worker thread, so the server keeps answering meanwhile.
 - ``POST /jobs/{id}/cancel``: stop a job (token).
 - ``GET /metrics``: Prometheus text format.
 - ``GET /docs``: OpenAPI.
@@ -16,13 +19,18 @@ learns.
 
 from __future__ import annotations
 
+import logging
 from typing import Annotated, Any, Protocol
 
+import anyio.to_thread
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Response
 from pydantic import BaseModel, Field
 
+from avatar_station.render import NoTrajectory, RenderUnavailable
 from avatar_station.store import JobRecord, JobStore
 from common.service import bearer_guard
+
+log = logging.getLogger(__name__)
 
 
 class AvatarControl(Protocol):
@@ -35,6 +43,11 @@ class AvatarControl(Protocol):
     def cancel(self, job_id: str, reason: str) -> JobRecord | None: ...
 
     def metrics(self) -> str: ...
+
+    def render(self, job_id: str) -> bytes:
+        """A PNG of the job's last planned grasp (``KeyError``: no such job; ``NoTrajectory``,
+        ``RenderUnavailable``)."""
+        ...
 
 
 class JobView(BaseModel):
@@ -129,6 +142,30 @@ def create_app(control: AvatarControl, token: str = "") -> FastAPI:
             EventView(seq=e.seq, t=e.t, state=e.state, kind=e.kind, data=e.data)
             for e in control.store.events(job_id)
         ]
+
+    @jobs.get(
+        "/{job_id}/render",
+        response_class=Response,
+        responses={
+            200: {"content": {"image/png": {}}, "description": "a strip of five moments of the grasp"},
+            404: {"description": "no such job"},
+            409: {"description": "the job has no planned trajectory yet"},
+            503: {"description": "pictures cannot be drawn on this host (the reason is given)"},
+        },
+    )
+    async def render_job(job_id: str) -> Response:
+        try:
+            png = await anyio.to_thread.run_sync(control.render, job_id)
+        except KeyError:
+            raise HTTPException(404, f"no job {job_id}") from None
+        except NoTrajectory as exc:
+            raise HTTPException(409, str(exc)) from None
+        except RenderUnavailable as exc:
+            raise HTTPException(503, f"cannot render here: {exc}") from None
+        except Exception as exc:  # a picture must never take the API down
+            log.exception("rendering job %s failed", job_id)
+            raise HTTPException(503, f"rendering failed: {type(exc).__name__}: {exc}") from None
+        return Response(png, media_type="image/png")
 
     @jobs.post("/{job_id}/cancel", response_model=JobView, dependencies=[Depends(guard)])
     def cancel_job(job_id: str, body: CancelRequest | None = None) -> JobView:

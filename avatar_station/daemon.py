@@ -28,6 +28,7 @@ from avatar_station.config import AvatarConfig
 from avatar_station.intake import Accepted, Rejected, parse_job_request
 from avatar_station.metrics import render_metrics
 from avatar_station.pipeline import Pipeline
+from avatar_station.render import JobRenderer
 from avatar_station.robot import RobotInterface, SimulatedRobot
 from avatar_station.store import TERMINAL_STATES, JobRecord, JobStore
 from common import codec, keys
@@ -63,6 +64,7 @@ class AvatarDaemon:
         self.started_at = clock()
         self.store = JobStore(config.store)
         self.robot: RobotInterface = robot or SimulatedRobot(config.world)
+        self.renderer = JobRenderer(self.store, config.world.scene)
         self.stop_event = threading.Event()
         self.counters: dict[str, int] = {
             "received": 0,
@@ -345,6 +347,10 @@ class AvatarDaemon:
         rec = self.store.update(job_id, state="cancelled", error=reason)
         self.publish_job(rec)
         return rec
+
+    def render(self, job_id: str) -> bytes:
+        """A PNG strip of ``job_id``'s last planned grasp (:class:`~avatar_station.render.JobRenderer`)."""
+        return self.renderer.render(job_id)
 
     def health(self) -> dict[str, Any]:
         now = self.clock()

@@ -169,10 +169,11 @@ def fuzz_variant(
         sent += 1
         api.statuses[response.status_code] += 1
         api.by_operation[f"{op.label} [{label}]"][response.status_code] += 1
-        note(f"{op.label} [{label}]: {response.status_code} {response.text[:500]}")
+        body = response.content[:500].decode(errors="replace")  # some routes answer binary (PNG)
+        note(f"{op.label} [{label}]: {response.status_code} {body}")
         if response.status_code >= 500:
             api.server_errors.append(f"{op.label} [{label}]: {case.as_curl_command()}")
-        assert response.status_code < 500, (op.label, label, response.text[:500])
+        assert response.status_code < 500, (op.label, label, body)
 
     try:
         run()
