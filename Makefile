@@ -42,10 +42,10 @@ bench: $(STAMP)
 
 # A reduced sweep of the paper's experiments (under 20 minutes on 2 cores); experiments-full runs the whole one.
 experiments: $(STAMP)
-	MUJOCO_GL=egl $(VENV)/bin/mmt-experiment all --reduced --out docs/results
+	MUJOCO_GL=egl $(VENV)/bin/mmt-experiment all --reduced --render --out docs/results
 
 experiments-full: $(STAMP)
-	MUJOCO_GL=egl $(VENV)/bin/mmt-experiment all --out out/experiments-full
+	MUJOCO_GL=egl $(VENV)/bin/mmt-experiment all --render --out out/experiments-full
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -53,8 +53,8 @@ from avatar_station.experiments.sweeps import (
 
 log = logging.getLogger(__name__)
 MAKE_TARGETS = {
-    ("all", "--reduced", "--out", "docs/results"): "make experiments",
-    ("all", "--out", "out/experiments-full"): "make experiments-full",
+    ("all", "--reduced", "--render", "--out", "docs/results"): "make experiments",
+    ("all", "--render", "--out", "out/experiments-full"): "make experiments-full",
 }
 SCENARIO = "moon"
 

@@ -162,6 +162,13 @@ def section_dmp_alone(shift: Sequence[Row], unc: Sequence[Row]) -> list[str]:
     ]
     out += _table(["object", "axis", "DMP alone grasps", "fails", "fails: grasp out of reach"], body)
     out.append("")
+    home = {t: runs[0] for (t, a, v), runs in _conditions(shift).items() if v == 0}
+    if home:
+        said = [
+            f"{'grasps' if r['dmp_alone_success'] else 'fails on'} the {t} ({r['dmp_alone_fingers']} fingers)"
+            for t, r in sorted(home.items())
+        ]
+        out += ["At the demonstrated pose (no shift) the DMP alone " + "; ".join(said) + ".", ""]
     ik = [r["ik_grasp_error"] for r in shift if _kind([r]) == "unreachable"]
     if ik:
         skipped = any(r["status"] == "unreachable" for r in shift)
@@ -250,21 +257,19 @@ def _shift_verdicts(
             "updates, "
             f"PI² {pi2:g} (paper: at 40 cm PoWER needs more) — {_agree(power > pi2)}."
         )
-    enac = [r for r in shift if r["learner"] == "enac" and r["status"] in ("learned", "not_within_cap")]
-    if enac:
-        fails = sum(1 for r in enac if not r["success"])
+    tried = [r for r in shift if r["status"] in ("learned", "not_within_cap")]
+    if any(r["learner"] == "enac" for r in tried):
+        fails = {n: sum(1 for r in tried if r["learner"] == n and not r["success"]) for n in learners}
+        enac = [r for r in tried if r["learner"] == "enac"]
         over = sum(1 for r in enac if r["success"] and r["updates"] > 50)
         top = max((r["updates"] for r in enac if r["success"]), default=0)
-        if cap <= 50:
-            tail = (
-                f"with a cap of {cap} the paper's outliers above 50 can only show as runs without success "
-                f"— {_agree(fails > 0)}"
-            )
-        else:
-            tail = f"{over} needed more than 50 — {_agree(over + fails > 0)}"
+        most = fails["enac"] > 0 and fails["enac"] == max(fails.values())
+        limit = f"a cap of {cap} cannot show updates above 50" if cap <= 50 else f"{over} needed more than 50"
+        others = ", ".join(f"{_name(n)} {fails[n]}" for n in learners if n != "enac")
         lines.append(
-            f"- eNAC where learning was needed: {len(enac) - fails} of {len(enac)} runs succeeded (at most "
-            f"{top} updates), {fails} found no grasp within {cap}; {tail} (paper: outliers above 50)."
+            f"- eNAC where learning was needed: {len(enac) - fails['enac']} of {len(enac)} runs succeeded "
+            f"(at most {top} updates), {fails['enac']} found no grasp within {cap} (the others: {others}); "
+            f"{limit} — {'consistent with' if most else '**unlike**'} the paper's eNAC outliers."
         )
     return lines
 
@@ -273,6 +278,7 @@ def section_y_vs_x(shift: Sequence[Row]) -> list[str]:
     out = ["## 3. Is y harder than x on the arm?", "", "> Paper: Y harder than X.", ""]
     conds = _conditions(shift)
     lines, votes = [], []
+    learned_by_axis: dict[str, list[int]] = {"x": [], "y": []}
     for target in sorted({t for t, _, _ in conds}):
         stats = {}
         for axis in ("x", "y"):
@@ -284,6 +290,8 @@ def section_y_vs_x(shift: Sequence[Row]) -> list[str]:
         if set(stats) != {"x", "y"}:
             continue
         (fx, lx, nx), (fy, ly, ny) = stats["x"], stats["y"]
+        learned_by_axis["x"] += lx
+        learned_by_axis["y"] += ly
         first_x = fx[0] if fx else math.inf
         first_y = fy[0] if fy else math.inf
         if (first_x, -len(fx)) < (first_y, -len(fy)):
@@ -305,17 +313,24 @@ def section_y_vs_x(shift: Sequence[Row]) -> list[str]:
     if not lines:
         return [*out, "Not measured (the sweep needs x and y shifts).", ""]
     if set(votes) == {"x"}:
-        verdict = "**Disagrees**: on our arm x is the hard direction."
+        verdict = "**Disagrees**: on our arm x is the hard direction — the DMP alone fails in x first."
     elif set(votes) == {"y"}:
         verdict = "**Agrees**: y is the hard direction here too."
     else:
         verdict = "**Partly**: it depends on the object."
+    lx, ly = learned_by_axis["x"], learned_by_axis["y"]
+    if lx and ly and statistics.median(ly) > statistics.median(lx):
+        verdict += (
+            " Where learning can fix the grasp, though, y needs more updates (median "
+            f"{_num(statistics.median(ly))} against {_num(statistics.median(lx))} in x): the largest "
+            "learnable shifts are in y."
+        )
     if shift[0]["scene"] == "arm":
         verdict += (
-            " Our arm stands at the table's −x edge facing +x: a shift in x moves the object along the "
-            "line to "
-            "the base, where the elbow's window of about ±0.2 m ends the reach; y moves it across, where the "
-            "arm reaches far (`common/arm.py`). The paper's robot stood so that y was its hard direction."
+            " Which direction is hard follows from where the arm stands: ours stands at the table's −x edge "
+            "facing +x, so a shift in x moves the object along the line to the base, where the elbow's "
+            "window of about ±0.2 m ends the reach, and y moves it across, where the arm reaches far "
+            "(`common/arm.py`)."
         )
     return [*out, *lines, "", verdict, ""]
 
@@ -358,16 +373,33 @@ def section_cylinder(shift: Sequence[Row]) -> list[str]:
     else:
         word = "**Disagrees** with the paper."
     out += ["", f"Best on the cylinder: **{_name(best)}**; worst: **{_name(worst)}**. {word}"]
-    failing = [
-        v for (t, a, v), runs in _conditions(shift).items() if t == "cylinder" and _kind(runs) != "grasps"
-    ]
-    positive = sorted(v for v in failing if v > 0)
-    if positive:
-        out.append(
-            f"The smallest cylinder shift where the DMP alone fails: {positive[0]:+g} (paper: a small shift "
-            f"already does) — {_agree(positive[0] <= 10)}."
-        )
+    out.append(_fragile_cylinder(shift))
     return [*out, ""]
+
+
+def _fragile_cylinder(shift: Sequence[Row]) -> str:
+    """Where the DMP alone first fails, cylinder against box, per axis (the paper: the cylinder fails at
+    a small shift already)."""
+    first: dict[tuple[str, str], float] = {}
+    for (t, a, v), runs in _conditions(shift).items():
+        if v > 0 and _kind(runs) != "grasps" and (t, a) not in first:
+            first[(t, a)] = v
+    parts, earlier, small = [], 0, False
+    for axis in ("x", "y"):
+        cyl, box = first.get(("cylinder", axis), math.inf), first.get(("box", axis), math.inf)
+        if math.isinf(cyl) and math.isinf(box):
+            continue
+        shown = ["never" if math.isinf(v) else f"{v:+g} cm" for v in (cyl, box)]
+        parts.append(f"in {axis} the cylinder from {shown[0]}, the box from {shown[1]}")
+        earlier += cyl < box
+        small = small or cyl <= 10
+    if not parts:
+        return "The DMP alone grasps the cylinder at every shift measured — **disagrees**."
+    tail = ": it fails before the box, but not at small shifts" if earlier and not small else ""
+    return (
+        "Where the DMP alone first fails: " + "; ".join(parts) + ". Paper: a small shift already breaks "
+        f"the cylinder — {_agree(small, earlier > 0)}{tail}."
+    )
 
 
 def section_curve(curve: Sequence[Row]) -> list[str]:
@@ -420,11 +452,20 @@ def section_curve(curve: Sequence[Row]) -> list[str]:
     ]
     out += [*_table(header, body), ""]
     lowest = min(stats, key=lambda n: stats[n]["final"])
-    steadiest = min(stats, key=lambda n: stats[n]["rough"])
+    moving = [n for n in stats if 2 * len(stats[n]["half"]) > stats[n]["n"]] or list(stats)
+    steadiest = min(moving, key=lambda n: stats[n]["rough"])
+    still = [n for n in stats if n not in moving]
     steep = sorted(stats, key=lambda n: stats[n]["at5"])
     lines = [
         f"- Lowest final cost: **{_name(lowest)}** (paper: PI²) — {_agree(lowest == 'pi2')}.",
-        f"- Steadiest (least roughness): **{_name(steadiest)}** (paper: PI²) — {_agree(steadiest == 'pi2')}.",
+        f"- Steadiest (least roughness) of the learners that halve the cost: **{_name(steadiest)}** "
+        f"(paper: PI²) — {_agree(steadiest == 'pi2')}"
+        + (
+            f" ({', '.join(_name(n) for n in still)} never halved it: a cost that hardly moves is not "
+            "steady learning)."
+            if still
+            else "."
+        ),
     ]
     if len(steep) >= 2:
         top2, fast = set(steep[:2]), {"pi2", "power"}
@@ -567,9 +608,7 @@ def build_report(
             "Grasps of selected runs (`--render`; the DMP alone, then the learned policy, where the object "
             "truly is):",
             "",
-            *(f"- [{Path(p).stem}]({p})" for p in pictures),
-            "",
-            f"![{Path(pictures[0]).stem}]({pictures[0]})",
+            *(f"![{Path(p).stem}]({p})" for p in pictures),
         ]
     out.append("")
     return "\n".join(out)
@@ -581,6 +620,7 @@ def _header(rows: Sequence[Row], meta: Mapping[str, Any]) -> list[str]:
     counts = _group(rows, lambda r: r["sweep"])
     runs = ", ".join(f"{len(v)} {k}" for k, v in counts.items())
     skip = " Grasps out of the arm's reach are not learned." if size.get("skip_unreachable") else ""
+    grid = _grid(rows)
     return [
         f"Made by `{meta.get('command', 'mmt-experiment')}`{make}. Every number below is computed from "
         "`results.csv` in this folder (one row per run) by `avatar_station/experiments/report.py`; the "
@@ -591,7 +631,7 @@ def _header(rows: Sequence[Row], meta: Mapping[str, Any]) -> list[str]:
         "schedule of a 100-update run, so a run that succeeds within the cap is exactly the start of "
         "the full one); "
         f"learning curves of {size.get('curve_updates', '?')} updates, seeds: {size.get('curve_seeds', '?')}."
-        f"{skip}",
+        f"{skip}{grid}",
         "- Learning: the paper's loop (7 roll-outs + 2 reused per update) in the true world (the paper's "
         "evaluation mode); PI², PI^BB and PoWER learn shape and goal (goal exploration 4 cm unless varied), "
         "eNAC the shape only (it explores actions).",
@@ -600,3 +640,18 @@ def _header(rows: Sequence[Row], meta: Mapping[str, Any]) -> list[str]:
         f"other work); MuJoCo {meta.get('mujoco', '?')}.",
         "",
     ]
+
+
+def _grid(rows: Sequence[Row]) -> str:
+    """The conditions the rows cover, in words (shifts per axis, perception errors, goal exploration)."""
+    parts = []
+    for axis in ("x", "y", "yaw"):
+        values = sorted({shift_value(r) for r in rows if r["sweep"] == "shift" and r["axis"] == axis})
+        if values:
+            parts.append(f"{axis} " + ", ".join(f"{v:g}" for v in values) + f" {_unit(axis)}")
+    unc = [r for r in rows if r["sweep"] == "uncertainty"]
+    if unc:
+        parts.append("perception errors " + ", ".join(f"{e:g}" for e in _errors(unc)) + " cm")
+        stds = sorted({100 * r["goal_std"] for r in unc})
+        parts.append("goal exploration " + ", ".join(f"{s:g}" for s in stds) + " cm")
+    return (" Conditions: " + "; ".join(parts) + ".") if parts else ""
