@@ -174,6 +174,7 @@ def write_outputs(folder: Path, rows: list[dict[str, Any]], meta: dict[str, Any]
     from netem.scenario import load_scenario
 
     delay = float(load_scenario(SCENARIO).link.delay)
+    folder.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     for target in OBJECTS:
         written.append(figures.shift_figure(rows, target, folder / f"shift_{target}.png"))  # type: ignore[arg-type]
@@ -212,6 +213,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         store = ResultsStore(folder)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.sweep == "report" and not len(store):
+        print(f"error: no results in {store.path} to report on", file=sys.stderr)
         return 2
     sweeps = list(SWEEPS) if args.sweep in ("all", "report") else [args.sweep]
     meta = _meta(folder)
