@@ -10,7 +10,8 @@ robot and its world here (DESIGN §2, §7):
 - **perception** reports the true pose plus a fixed horizontal error of ``perception_error`` metres in a
   direction drawn once from ``perception_seed`` (the paper's uncertainty magnitude), plus optional fresh
   noise at every look;
-- **execution** simulates the deployed trajectory in the true world and reports the grasp outcome.
+- **execution** simulates the deployed trajectory in the true world, on the configured scene (the floating
+  hand, or the arm whose reach and joint limits bite), and reports the grasp outcome.
 
 Being a simulation it can also say what would have happened (:meth:`SimulatedRobot.dry_run`) and expose the
 true pose for the ``true`` learning world (the paper's evaluation mode); a hardware driver returns
@@ -145,7 +146,7 @@ class SimulatedRobot:
         with self._lock:
             sim = self._sims.get(name)
             if sim is None:
-                sim = GraspSimulator.build(name, 1)
+                sim = GraspSimulator.build(name, 1, scene=self.settings.scene)
                 self._sims[name] = sim
             return sim
 

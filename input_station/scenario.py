@@ -2,7 +2,8 @@
 
     mmt-scenario list
     mmt-scenario run NAME [--object box|cylinder|cube] [--shift DX DY] [--uncertainty M]
-                          [--learner pi2|pibb|power|enac] [--seed N] [--report FILE] [--workers N]
+                          [--scene floating|arm] [--learner pi2|pibb|power|enac] [--seed N]
+                          [--report FILE] [--workers N]
                           [--attach --input-url URL --avatar-url URL --token T] [--keep DIR]
 
 ``run`` starts the three daemons (avatar station, input station, netem relay) as subprocesses on free
@@ -14,7 +15,8 @@ SIGTERM, prints a summary and writes a JSON report. With ``--attach`` it uses da
 What the run sets up: the operator demonstrates against the object where the local model shows it; during
 the delay the object moves by ``--shift`` (metres) and the avatar perceives it ``--uncertainty`` metres off
 in a horizontal direction drawn from ``--seed``. On the floating hand the goal transform absorbs any shift,
-so only the perception error makes learning necessary (DESIGN §7).
+so only the perception error makes learning necessary (DESIGN §7); ``--scene arm`` puts the avatar's hand
+on the 7-DoF arm, whose reach and joint limits make large shifts fail too.
 
 The report's ``timeline`` is seconds from the moment the demonstration is submitted (all daemons run on
 this machine's clock): ``demo_sent`` (the input station sent it), ``received_at_avatar``, ``plan_ready``,
@@ -73,6 +75,7 @@ class RunOptions:
     object: str = "box"
     shift: tuple[float, float] = (0.0, 0.0)
     uncertainty: float = 0.0
+    scene: str = "floating"
     learner: str = "pi2"
     seed: int = 0
     workers: int = 2
@@ -155,6 +158,7 @@ def write_configs(layout: Layout, opts: RunOptions) -> dict[str, Path]:
         "http": {"port": layout.avatar_port, "token": layout.token},
         "farm": {"workers": opts.workers},
         "world": {
+            "scene": opts.scene,
             "shift": list(opts.shift),
             "perception_error": opts.uncertainty,
             "perception_seed": opts.seed,
@@ -464,6 +468,7 @@ def build_report(
         "object": opts.object,
         "shift": list(opts.shift),
         "uncertainty": opts.uncertainty,
+        "scene": opts.scene,
         "learner": opts.learner,
         "seed": opts.seed,
         "job_id": job_id,
@@ -505,7 +510,7 @@ def summary(report: dict[str, Any]) -> str:
         "",
         f"job {report['job_id']}: {report['status'].upper()}",
         f"  object {report['object']} moved by {report['shift']} m, perceived {report['uncertainty']} m off; "
-        f"learner {report['learner']}, seed {report['seed']}",
+        f"{report.get('scene', 'floating')} scene, learner {report['learner']}, seed {report['seed']}",
         f"  DMP alone would have {'grasped' if report['dmp_only_success'] else 'failed'}; "
         f"{report['updates']} learning updates, {report['rollouts']} simulated roll-outs, "
         f"{report['attempts']} deployment attempt(s)",
@@ -540,6 +545,12 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--object", choices=("box", "cylinder", "cube"), default="box")
     r.add_argument("--shift", nargs=2, type=float, metavar=("DX", "DY"), default=(0.0, 0.0))
     r.add_argument("--uncertainty", type=float, default=0.0, metavar="M")
+    r.add_argument(
+        "--scene",
+        choices=("floating", "arm"),
+        default="floating",
+        help="the avatar's hand, alone or on an arm",
+    )
     r.add_argument("--learner", choices=("pi2", "pibb", "power", "enac"), default="pi2")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--report", type=Path)
@@ -573,6 +584,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         object=args.object,
         shift=(float(args.shift[0]), float(args.shift[1])),
         uncertainty=args.uncertainty,
+        scene=args.scene,
         learner=args.learner,
         seed=args.seed,
         workers=args.workers,

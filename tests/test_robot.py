@@ -1,0 +1,54 @@
+"""The simulated robot executes on the scene the avatar is configured with (``world.scene``)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from avatar_station.config import WorldSettings
+from avatar_station.robot import SimulatedRobot
+from common import dmp
+from common.operator import scripted_demo, split_demo
+from common.scene import OBJECTS
+from input_station.scenario import RunOptions, Stack
+
+
+def test_the_robot_executes_on_the_configured_scene() -> None:
+    """A box moved 40 cm along the line to the arm's base is grasped by the floating hand and out of the
+    arm's reach: the same checked trajectory must fail on a robot configured as the arm."""
+    pose0 = OBJECTS["box"].default_pose
+    reach, timing = split_demo(scripted_demo("box", pose0))
+    policy = dmp.fit(reach.times, reach.poses)
+    outcomes = {}
+    for scene in ("floating", "arm"):
+        robot = SimulatedRobot(WorldSettings(scene=scene, shift=(0.4, 0.0)))
+        try:
+            robot.begin_job("box", pose0)
+            moved = robot.true_pose("box")
+            trajectory = policy.rollout(goal=policy.retarget(pose0, moved)[1])[1]
+            outcomes[scene] = robot.execute(trajectory, policy.dt, timing, "box")
+        finally:
+            robot.close()
+    assert outcomes["floating"].success and outcomes["floating"].fingers >= 4
+    assert not outcomes["arm"].success
+    assert np.isfinite(outcomes["arm"].lift)
+
+
+def test_a_scenario_on_the_arm_fails_a_grasp_that_the_floating_hand_makes() -> None:
+    """``mmt-scenario --scene arm`` reaches the avatar's world: the same job (the cylinder moved 20 cm along
+    the line to the arm's base, perceived exactly) succeeds with the DMP alone on the floating hand and
+    fails on the arm (the DMP alone fails there, and one learning update is not enough)."""
+    task = {"learning_world": "true", "max_updates": 1, "max_attempts": 1}
+    summaries = {}
+    for scene in ("floating", "arm"):
+        stack = Stack(RunOptions("lan", scene=scene, shift=(0.2, 0.0), workers=0, quiet=True))
+        try:
+            with stack:
+                job_id = stack.submit("cylinder", seed=0, **task)["job_id"]
+                view = stack.follow(job_id, timeout=180)
+                summaries[scene] = (view["result"]["state"], stack.avatar_job(job_id)["summary"])
+        finally:
+            stack.cleanup()
+    state, summary = summaries["floating"]
+    assert state == "succeeded" and summary["dmp_only_success"] is True, summary.get("error")
+    state, summary = summaries["arm"]
+    assert summary["dmp_only_success"] is False, summary.get("error")
