@@ -171,6 +171,8 @@ def fuzz_variant(
         api.by_operation[f"{op.label} [{label}]"][response.status_code] += 1
         body = response.content[:500].decode(errors="replace")  # some routes answer binary (PNG)
         note(f"{op.label} [{label}]: {response.status_code} {body}")
+        if response.status_code == 503 and op.label.endswith("/render") and "cannot render here" in body:
+            return  # the documented answer of a host without offscreen GL, not a server error
         if response.status_code >= 500:
             api.server_errors.append(f"{op.label} [{label}]: {case.as_curl_command()}")
         assert response.status_code < 500, (op.label, label, body)
