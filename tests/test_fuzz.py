@@ -763,8 +763,10 @@ def downlink_samples(draw: st.DrawFn) -> tuple[str, bytes]:
     tree = _tree(next(b for s, b in zip(SEEDS, SEED_BYTES, strict=True) if type(s) is cls))
     if "job_id" in tree:
         tree["job_id"] = jid if choice == "match" else draw(st.sampled_from(SEED_IDS))
+    # One field in four extreme: with more, hardly a status is valid, and the accepting path (fresh or
+    # stale status for a known job) would go untested now that a payload must name its key's job.
     for name in ("seq", "update_count", "fingers", "best_cost", "sent_at", "stamp", "last_seen"):
-        if name in tree and draw(st.booleans()):
+        if name in tree and draw(st.integers(0, 3)) == 0:
             tree[name] = draw(_EXTREMES)
     if "state" in tree and draw(st.booleans()):
         tree["state"] = draw(st.sampled_from([s.value for s in m.JobState]))
