@@ -19,6 +19,16 @@ the critically damped closed form, and its forced response is the exact zero-ord
 (forcing sampled at mid-step, second-order accurate) run as a second-order IIR filter over the time axis
 of a whole batch (``scipy.signal.lfilter``).
 
+A roll-out towards a goal other than the demonstrated one does not hand the transformation system the
+whole goal offset at once: that step would be an acceleration jump at t = 0 of α β Δg / τ² (about
+40 m/s² per metre for a 2 s reach), which a safety envelope rightly refuses once an object moved 30 cm.
+The goal instead moves from the demonstrated goal to the new one as ``g(t) = g − Δg · exp(−α_g t / τ)``,
+Ijspeert's goal filter in closed form (``α_g = goal_alpha``, three times α_s by default: the goal's own
+residual at ``T`` is s_end³ of Δg, a roll-out still ends within 0.1 mm of a goal moved 40 cm, and the
+start's acceleration for a 40 cm move drops from 13.5 to about 4 m/s²). Being a known input of the same
+linear system, it goes through the same filter as the forcing. A roll-out to the demonstrated goal is
+unchanged; ``goal_alpha = 0`` turns the filter off (the goal steps).
+
 Times are seconds from the start of the movement; ``duration`` is τ.
 """
 
@@ -58,10 +68,16 @@ class DmpParameters:
     beta: float = 25.0 / 4.0
     s_end: float = 0.01
     formulation: Formulation = "shape"
+    goal_alpha: float | None = None
+    """Rate of the goal filter (see the module docstring); ``None``: three times α_s; 0: no filter."""
 
     @property
     def alpha_s(self) -> float:
         return -math.log(self.s_end)
+
+    @property
+    def alpha_g(self) -> float:
+        return 3.0 * self.alpha_s if self.goal_alpha is None else float(self.goal_alpha)
 
 
 def basis_centres(n_basis: int, alpha_s: float) -> tuple[Array, Array]:
@@ -237,7 +253,11 @@ class Dmp:
         forced = _forced_response(w.reshape(b * N_DIMS, -1), t, tau, self.n_basis, self.params)
         forced = forced.reshape(b, N_DIMS, -1) * k[..., None]
         free = _free_response(t, y0[None, :] - g, tau, self.params)  # (B, 6, N)
-        return np.ascontiguousarray(np.moveaxis(g[..., None] + free + forced, -1, 1))
+        out = g[..., None] + free + forced
+        shift = g - self.goal[None, :]
+        if self.params.alpha_g > 0 and np.any(shift):
+            out += _goal_filter_response(shift, t, tau, self.n_basis, self.params)
+        return np.ascontiguousarray(np.moveaxis(out, -1, 1))
 
     def amplitude_scale(self, start: ArrayLike, goals: ArrayLike) -> Array:
         """The forcing factor ``k_d`` ``(B, 6)`` for one start and goals ``(B, 6)``: ones in the shape
@@ -286,6 +306,7 @@ class Dmp:
             "beta": float(self.params.beta),
             "s_end": float(self.params.s_end),
             "formulation": self.params.formulation,
+            "goal_alpha": self.params.goal_alpha,
             "demo_amplitude": self.demo_amplitude.copy(),
         }
 
@@ -300,7 +321,10 @@ class Dmp:
             beta=float(d.get("beta", 25.0 / 4.0)),  # type: ignore[arg-type]
             s_end=float(d.get("s_end", 0.01)),  # type: ignore[arg-type]
             formulation=str(d.get("formulation", "shape")),  # type: ignore[arg-type]
+            goal_alpha=None if d.get("goal_alpha") is None else float(d["goal_alpha"]),  # type: ignore[arg-type]
         )
+        if not (math.isfinite(params.alpha_g) and params.alpha_g >= 0):
+            raise ValueError(f"DMP parameter goal_alpha must be finite and >= 0, got {params.alpha_g!r}")
         for name in ("alpha", "beta", "s_end"):
             value = getattr(params, name)
             if not (math.isfinite(value) and value > 0):
@@ -323,6 +347,17 @@ def _forced_response(w: Array, t: Array, duration: float, n_basis: int, p: DmpPa
     """Trajectory offsets ``(R, N)`` caused by forcing with weights ``w`` ``(R, K)`` from rest."""
     basis_t, b, a = _forcing_system(len(t), float(t[-1] - t[0]), duration, n_basis, p)
     return lfilter(b, a, w @ basis_t, axis=-1)
+
+
+def _goal_filter_response(shift: Array, t: Array, duration: float, n_basis: int, p: DmpParameters) -> Array:
+    """Offsets ``(B, 6, N)`` from the goal moving to ``g`` from ``g − shift`` as ``exp(−α_g t/τ)``: the goal
+    term's difference ``α β (g(t) − g)`` is a forcing of the same system (mid-step, zero-order hold)."""
+    _basis, b, a = _forcing_system(len(t), float(t[-1] - t[0]), duration, n_basis, p)
+    dt = float(t[1] - t[0]) if len(t) > 1 else duration
+    mid = np.minimum(t - t[0] + 0.5 * dt, duration)
+    decay = np.exp(-p.alpha_g * mid / duration)
+    drive = -p.alpha * p.beta * shift[..., None] * decay  # (B, 6, N)
+    return lfilter(b, a, drive, axis=-1)
 
 
 @lru_cache(maxsize=16)

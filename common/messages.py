@@ -215,6 +215,8 @@ class DmpSpec(WireModel):
     beta: Seconds = 25.0 / 4.0
     s_end: Annotated[float, Field(gt=0.0, lt=1.0)] = 0.01
     formulation: Literal["shape", "scaled"] = "shape"
+    goal_alpha: Annotated[float, Field(ge=0.0, le=1000.0)] | None = None
+    """Rate of the goal filter (``common.dmp``); absent: the default, three times α_s."""
     demo_amplitude: Pose = Field(default_factory=lambda: np.zeros(N_DIMS))
 
     @model_validator(mode="after")

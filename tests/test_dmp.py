@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -82,12 +83,17 @@ def bump_demo() -> tuple[np.ndarray, np.ndarray]:
     return t, p
 
 
+def _stepped(d: dmp.Dmp) -> dmp.Dmp:
+    return dataclasses.replace(d, params=dataclasses.replace(d.params, goal_alpha=0.0))
+
+
 def test_scaled_formulation_mirrors_when_goal_flips_sign_and_shape_does_not() -> None:
     t, p = bump_demo()
     goal = np.zeros(6)
     goal[0] = -0.2  # g − y0 flips sign
-    shape_dmp = dmp.fit(t, p, formulation="shape", cutoff_hz=None)
-    scaled_dmp = dmp.fit(t, p, formulation="scaled", cutoff_hz=None)
+    # The closed forms below hold for a goal that steps (goal filter off); the filter is tested apart.
+    shape_dmp = _stepped(dmp.fit(t, p, formulation="shape", cutoff_hz=None))
+    scaled_dmp = _stepped(dmp.fit(t, p, formulation="scaled", cutoff_hz=None))
     times, demo = shape_dmp.rollout()
     _, shape = shape_dmp.rollout(goal=goal)
     _, scaled = scaled_dmp.rollout(goal=goal)
@@ -110,7 +116,7 @@ def test_scaled_formulation_mirrors_when_goal_flips_sign_and_shape_does_not() ->
 def test_scaled_formulation_scales_amplitude_and_equals_shape_at_demo_goal() -> None:
     t, p = bump_demo()
     shape = dmp.fit(t, p, cutoff_hz=None)
-    scaled = dmp.fit(t, p, formulation="scaled", cutoff_hz=None)
+    scaled = _stepped(dmp.fit(t, p, formulation="scaled", cutoff_hz=None))
     np.testing.assert_allclose(shape.rollout()[1], scaled.rollout()[1], atol=1e-12)
     goal = np.zeros(6)
     goal[0] = 0.4  # twice the demonstrated amplitude
@@ -270,3 +276,65 @@ def test_a_long_dense_demo_is_smoothed_on_a_bounded_grid() -> None:
     y = np.zeros((t.size, 1))
     grid, smooth = _smooth(t, y, 8.0)
     assert grid.size <= MAX_SMOOTH_SAMPLES + 1 and smooth.shape == (grid.size, 1)
+
+
+def _integrated(d: dmp.Dmp, goal: np.ndarray, substeps: int = 20) -> np.ndarray:
+    """The transformation system integrated by RK4 on a grid ``substeps`` times finer, with the goal
+    moving as the module docstring says and the forcing of the fitted weights: the reference the closed
+    form and the filter must match."""
+    p, tau = d.params, d.duration
+    c, h = dmp.basis_centres(d.n_basis, p.alpha_s)
+    n = round(tau / d.dt)
+    dt = tau / (n * substeps)
+    shift = goal - d.goal
+
+    def acc(t: float, y: np.ndarray, v: np.ndarray) -> np.ndarray:
+        s_t = dmp.phase(np.array([t]), tau, p.alpha_s)
+        f = (dmp.features(s_t, c, h) @ d.weights.T)[0]
+        g_t = goal - shift * math.exp(-p.alpha_g * t / tau) if p.alpha_g > 0 else goal
+        return (p.alpha * (p.beta * (g_t - y) - tau * v) + f) / tau**2
+
+    y, v, out = d.start.copy(), np.zeros(6), [d.start.copy()]
+    for i in range(n * substeps):
+        t = i * dt
+        k1y, k1v = v, acc(t, y, v)
+        k2y, k2v = v + 0.5 * dt * k1v, acc(t + 0.5 * dt, y + 0.5 * dt * k1y, v + 0.5 * dt * k1v)
+        k3y, k3v = v + 0.5 * dt * k2v, acc(t + 0.5 * dt, y + 0.5 * dt * k2y, v + 0.5 * dt * k2v)
+        k4y, k4v = v + dt * k3v, acc(t + dt, y + dt * k3y, v + dt * k3v)
+        y = y + dt / 6.0 * (k1y + 2 * k2y + 2 * k3y + k4y)
+        v = v + dt / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
+        if (i + 1) % substeps == 0:
+            out.append(y.copy())
+    return np.array(out)
+
+
+@pytest.mark.parametrize("goal_alpha", [None, 0.0])
+def test_rollout_matches_an_integration_of_the_system_with_and_without_the_goal_filter(
+    goal_alpha: float | None,
+) -> None:
+    t, p = grasp_like_demo()
+    d = dmp.fit(t, p, n_basis=20)
+    d = dataclasses.replace(d, params=dataclasses.replace(d.params, goal_alpha=goal_alpha))
+    goal = d.goal + np.array([0.30, -0.20, 0.05, 0.1, -0.1, 0.5])
+    _, y = d.rollout(goal=goal)
+    np.testing.assert_allclose(y, _integrated(d, goal), atol=2e-4)
+
+
+def test_the_goal_filter_removes_the_start_jump_and_keeps_the_demo() -> None:
+    """A goal moved 40 cm: stepped, the start accelerates by α β Δg / τ² at once; filtered, the start is
+    as gentle as the demo's and the end still within 0.1 mm. At the demonstrated goal nothing changes."""
+    t, p = grasp_like_demo()
+    d = dmp.fit(t, p)
+    goal = d.goal + np.array([0.40, 0.0, 0.0, 0.0, 0.0, 0.0])
+
+    def start_acceleration(y: np.ndarray) -> float:
+        return float(np.linalg.norm(y[2, :3] - 2 * y[1, :3] + y[0, :3]) / d.dt**2)
+
+    _, filtered = d.rollout(goal=goal)
+    _, stepped = _stepped(d).rollout(goal=goal)
+    _, demo = d.rollout()
+    expected_jump = d.params.alpha * d.params.beta * 0.40 / d.duration**2
+    assert start_acceleration(stepped) > 0.5 * expected_jump
+    assert start_acceleration(filtered) < 0.1 * expected_jump
+    assert np.all(np.abs(filtered[-1] - goal) < 1e-4)
+    np.testing.assert_array_equal(demo, _stepped(d).rollout()[1])
