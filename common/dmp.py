@@ -19,15 +19,18 @@ the critically damped closed form, and its forced response is the exact zero-ord
 (forcing sampled at mid-step, second-order accurate) run as a second-order IIR filter over the time axis
 of a whole batch (``scipy.signal.lfilter``).
 
-A roll-out towards a goal other than the demonstrated one does not hand the transformation system the
-whole goal offset at once: that step would be an acceleration jump at t = 0 of α β Δg / τ² (about
-40 m/s² per metre for a 2 s reach), which a safety envelope rightly refuses once an object moved 30 cm.
-The goal instead moves from the demonstrated goal to the new one as ``g(t) = g − Δg · exp(−α_g t / τ)``,
-Ijspeert's goal filter in closed form (``α_g = goal_alpha``, three times α_s by default: the goal's own
-residual at ``T`` is s_end³ of Δg, a roll-out still ends within 0.1 mm of a goal moved 40 cm, and the
-start's acceleration for a 40 cm move drops from 13.5 to about 4 m/s²). Being a known input of the same
-linear system, it goes through the same filter as the forcing. A roll-out to the demonstrated goal is
-unchanged; ``goal_alpha = 0`` turns the filter off (the goal steps).
+A roll-out whose start-to-goal offset differs from the demonstration's (a moved goal, a new start) does
+not hand the transformation system the whole difference at once: that step would be an acceleration
+jump at t = 0 of α β Δ / τ² (about 40 m/s² per metre for a 2 s reach), which a safety envelope rightly
+refuses once an object moved 30 cm. The goal instead starts where the demonstration's offset puts it,
+``y0 + k ⊙ (g − y0)_demo``, and moves to ``g`` as ``exp(−α_g t / τ)``: Ijspeert's goal filter in closed
+form (``α_g = goal_alpha``, three times α_s by default: the goal's own residual at ``T`` is s_end³ of
+the step, a roll-out still ends within 0.1 mm of a goal moved 40 cm, and the start's acceleration for a
+40 cm move drops from 13.5 to about 4 m/s²). Being a known input of the same linear system, it goes
+through the same filter as the forcing. The demonstration's own roll-out is unchanged, and so is every
+dimension of the scaled formulation (whose forcing scales with the offset, so there is no step);
+``goal_alpha = 0`` turns the filter off (the goal steps). ``demo_amplitude`` must be the demonstration's
+``g − y0`` (``fit`` sets it; the wire carries it).
 
 Times are seconds from the start of the movement; ``duration`` is τ.
 """
@@ -254,7 +257,9 @@ class Dmp:
         forced = forced.reshape(b, N_DIMS, -1) * k[..., None]
         free = _free_response(t, y0[None, :] - g, tau, self.params)  # (B, 6, N)
         out = g[..., None] + free + forced
-        shift = g - self.goal[None, :]
+        # How far the start-to-goal offset differs from the demonstration's (as the forcing sees it): the
+        # step the goal filter smooths. Zero for the demonstration itself and for every scaled dimension.
+        shift = (g - y0[None, :]) - k * self.demo_amplitude[None, :]
         if self.params.alpha_g > 0 and np.any(shift):
             out += _goal_filter_response(shift, t, tau, self.n_basis, self.params)
         return np.ascontiguousarray(np.moveaxis(out, -1, 1))

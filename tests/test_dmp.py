@@ -279,14 +279,14 @@ def test_a_long_dense_demo_is_smoothed_on_a_bounded_grid() -> None:
 
 
 def _integrated(d: dmp.Dmp, goal: np.ndarray, substeps: int = 20) -> np.ndarray:
-    """The transformation system integrated by RK4 on a grid ``substeps`` times finer, with the goal
-    moving as the module docstring says and the forcing of the fitted weights: the reference the closed
-    form and the filter must match."""
+    """The transformation system integrated by RK4 on a grid ``substeps`` times finer from ``d.start``,
+    with the goal moving as the module docstring says and the forcing of the fitted weights: the
+    reference the closed form and the filter must match."""
     p, tau = d.params, d.duration
     c, h = dmp.basis_centres(d.n_basis, p.alpha_s)
     n = round(tau / d.dt)
     dt = tau / (n * substeps)
-    shift = goal - d.goal
+    shift = (goal - d.start) - d.demo_amplitude  # the shape formulation: k = 1
 
     def acc(t: float, y: np.ndarray, v: np.ndarray) -> np.ndarray:
         s_t = dmp.phase(np.array([t]), tau, p.alpha_s)
@@ -338,3 +338,27 @@ def test_the_goal_filter_removes_the_start_jump_and_keeps_the_demo() -> None:
     assert start_acceleration(filtered) < 0.1 * expected_jump
     assert np.all(np.abs(filtered[-1] - goal) < 1e-4)
     np.testing.assert_array_equal(demo, _stepped(d).rollout()[1])
+
+
+def test_a_decoded_dmp_is_filtered_like_a_roll_out_to_its_goal() -> None:
+    """The avatar decodes by replacing start and goal (``dataclasses.replace``): the filter follows the
+    start-to-goal offset, not the stored goal, so the decoded DMP's own roll-out is the filtered one, and a
+    new start with the demonstrated offset needs no filter at all."""
+    t, p = grasp_like_demo()
+    d = dmp.fit(t, p)
+    goal = d.goal + np.array([0.40, -0.20, 0.0, 0.0, 0.0, 0.3])
+    decoded = dataclasses.replace(d, goal=goal)
+    np.testing.assert_allclose(decoded.rollout()[1], d.rollout(goal=goal)[1], atol=1e-12)
+    assert not np.allclose(decoded.rollout()[1], _stepped(decoded).rollout()[1], atol=1e-3)
+    moved = dataclasses.replace(d, start=d.start + 0.1, goal=d.goal + 0.1)
+    np.testing.assert_allclose(moved.rollout()[1], _stepped(moved).rollout()[1], atol=1e-12)
+
+
+def test_the_scaled_formulation_has_no_step_to_filter() -> None:
+    t, p = bump_demo()
+    scaled = dmp.fit(t, p, formulation="scaled", cutoff_hz=None)
+    goal = np.zeros(6)
+    goal[0] = 0.4
+    np.testing.assert_allclose(
+        scaled.rollout(goal=goal)[1], _stepped(scaled).rollout(goal=goal)[1], atol=1e-12
+    )

@@ -52,3 +52,19 @@ def test_a_scenario_on_the_arm_fails_a_grasp_that_the_floating_hand_makes() -> N
     assert state == "succeeded" and summary["dmp_only_success"] is True, summary.get("error")
     state, summary = summaries["arm"]
     assert summary["dmp_only_success"] is False, summary.get("error")
+
+
+def test_a_box_moved_40_cm_is_deployed_through_the_safety_envelope() -> None:
+    """Regression: the decoded DMP used to start with an acceleration step of α β Δg / τ² (13.5 m/s² for a
+    40 cm move, refused by the envelope's 10 m/s²); with the goal filter the job deploys and grasps."""
+    stack = Stack(RunOptions("lan", shift=(0.4, 0.0), workers=0, quiet=True))
+    try:
+        with stack:
+            job_id = stack.submit("box", seed=0, max_attempts=1)["job_id"]
+            view = stack.follow(job_id, timeout=180)
+            summary = stack.avatar_job(job_id)["summary"]
+    finally:
+        stack.cleanup()
+    assert view["result"]["state"] == "succeeded", summary.get("error")
+    safety = summary["attempts"][0]["safety"]
+    assert safety["ok"] and safety["peaks"]["acceleration"] < 10.0
