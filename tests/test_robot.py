@@ -34,16 +34,16 @@ def test_the_robot_executes_on_the_configured_scene() -> None:
 
 
 def test_a_scenario_on_the_arm_fails_a_grasp_that_the_floating_hand_makes() -> None:
-    """``mmt-scenario --scene arm`` reaches the avatar's world: the same job (the cylinder moved 20 cm along
-    the line to the arm's base, perceived exactly) succeeds with the DMP alone on the floating hand and
-    fails on the arm (the DMP alone fails there, and one learning update is not enough)."""
+    """``mmt-scenario --scene arm`` reaches the avatar's world: the same job (the box moved 30 cm along the
+    line to the arm's base, perceived exactly) succeeds with the DMP alone on the floating hand and fails
+    on the arm, where the grasp is out of reach."""
     task = {"learning_world": "true", "max_updates": 1, "max_attempts": 1}
     summaries = {}
     for scene in ("floating", "arm"):
-        stack = Stack(RunOptions("lan", scene=scene, shift=(0.2, 0.0), workers=0, quiet=True))
+        stack = Stack(RunOptions("lan", scene=scene, shift=(0.3, 0.0), workers=0, quiet=True))
         try:
             with stack:
-                job_id = stack.submit("cylinder", seed=0, **task)["job_id"]
+                job_id = stack.submit("box", seed=0, **task)["job_id"]
                 view = stack.follow(job_id, timeout=180)
                 summaries[scene] = (view["result"]["state"], stack.avatar_job(job_id)["summary"])
         finally:
@@ -51,7 +51,7 @@ def test_a_scenario_on_the_arm_fails_a_grasp_that_the_floating_hand_makes() -> N
     state, summary = summaries["floating"]
     assert state == "succeeded" and summary["dmp_only_success"] is True, summary.get("error")
     state, summary = summaries["arm"]
-    assert summary["dmp_only_success"] is False, summary.get("error")
+    assert state == "failed" and summary["dmp_only_success"] is False, summary.get("error")
 
 
 def test_a_box_moved_40_cm_is_deployed_through_the_safety_envelope() -> None:
