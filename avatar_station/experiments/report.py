@@ -254,8 +254,8 @@ def _shift_verdicts(
         power = statistics.median(_censored(r) for r in runs if r["learner"] == "power")
         lines.append(
             f"- At the largest learnable shift ({t}, {a} {v:+g} cm) PoWER needs a median of {power:g} "
-            "updates, "
-            f"PI² {pi2:g} (paper: at 40 cm PoWER needs more) — {_agree(power > pi2)}."
+            f"updates, PI² {pi2:g} (no success counted as {cap + 1}; paper: at 40 cm PoWER needs more) "
+            f"— {_agree(power > pi2)}."
         )
     tried = [r for r in shift if r["status"] in ("learned", "not_within_cap")]
     if any(r["learner"] == "enac" for r in tried):
@@ -267,8 +267,9 @@ def _shift_verdicts(
         limit = f"a cap of {cap} cannot show updates above 50" if cap <= 50 else f"{over} needed more than 50"
         others = ", ".join(f"{_name(n)} {fails[n]}" for n in learners if n != "enac")
         lines.append(
-            f"- eNAC where learning was needed: {len(enac) - fails['enac']} of {len(enac)} runs succeeded "
-            f"(at most {top} updates), {fails['enac']} found no grasp within {cap} (the others: {others}); "
+            f"- eNAC where learning was needed: {len(enac) - fails['enac']} of {len(enac)} runs succeeded"
+            f"{f' (at most {top} updates)' if top else ''}, {fails['enac']} found no grasp within {cap} "
+            f"(the others: {others}); "
             f"{limit} — {'consistent with' if most else '**unlike**'} the paper's eNAC outliers."
         )
     return lines
