@@ -353,8 +353,9 @@ def mutated_trees(draw: st.DrawFn) -> bytes:
             value = _explode(parent[path[-1]])
             if isinstance(value, list) and value and not isinstance(value[0], list | dict):
                 value[draw(st.integers(0, len(value) - 1))] = draw(NON_FINITE)
-            elif isinstance(value, list) and value and isinstance(value[0], list) and value[0]:
-                value[draw(st.integers(0, len(value) - 1))][0] = draw(NON_FINITE)
+            elif rows := [r for r in value if isinstance(r, list) and r] if isinstance(value, list) else []:
+                # A row of a nested list (a mutation before may have replaced other rows by scalars).
+                draw(st.sampled_from(rows))[0] = draw(NON_FINITE)
             else:
                 value = draw(NON_FINITE)
             parent[path[-1]] = value
