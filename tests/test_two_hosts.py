@@ -562,6 +562,7 @@ def test_a_job_crosses_two_hosts_through_the_deploy_routers_linked_over_mutual_t
     run_job_across(two_hosts, delay_scenario=None)
 
 
+@pytest.mark.slow  # ~20 s of waiting on the delay; the default suite keeps the other two layouts
 def test_a_job_crosses_two_hosts_over_the_moon_delay_with_the_timeouts_as_written(
     two_hosts: TwoHosts,
 ) -> None:
