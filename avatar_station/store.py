@@ -30,6 +30,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from common.sqlite import open_sqlite
+
 TERMINAL_STATES = frozenset({"succeeded", "failed", "rejected", "cancelled"})
 ACTIVE_STATES = frozenset({"received", "planning", "simulating", "learning", "deploying"})
 ALL_STATES = TERMINAL_STATES | ACTIVE_STATES
@@ -117,13 +119,9 @@ class JobStore:
 
     def __init__(self, path: str | Path, *, clock: Any = time.time) -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self._clock = clock
         self._lock = threading.RLock()
-        self._db = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None)
-        self._db.execute("PRAGMA journal_mode=WAL")
-        self._db.execute("PRAGMA synchronous=NORMAL")
-        self._db.execute("PRAGMA busy_timeout=5000")
+        self._db = open_sqlite(self.path)
         self._db.executescript(_SCHEMA)
         self._closed = False
 
