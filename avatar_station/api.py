@@ -79,6 +79,9 @@ class Health(BaseModel):
     peer: dict[str, Any]
     farm: dict[str, Any]
     link: dict[str, Any]
+    threads: dict[str, Any] = Field(default_factory=dict)
+    """The supervised threads (alive, restarts, last error) and ``failure``: why the station stopped
+    itself, if it did (then ``status`` is ``failed``)."""
 
 
 class CancelRequest(BaseModel):

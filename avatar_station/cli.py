@@ -1,7 +1,8 @@
 """``avatar-station [--config F]``: the avatar daemon (``python -m avatar_station`` is the same).
 
 Runs until SIGINT or SIGTERM (the first stops it cleanly, exit code 0; a second exits at once). A bad
-config stops start-up with exit code 2 and a message naming the field.
+config stops start-up with exit code 2 and a message naming the field; a thread the daemon cannot keep
+running stops it with exit code 1 (``common.service.run_daemon``).
 """
 
 from __future__ import annotations
@@ -9,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 from avatar_station.config import AvatarConfig
-from common.service import Daemon, run_daemon
+from common.service import Daemon, run_daemon, toml_settings
 
 
 def _make(config: AvatarConfig) -> Daemon:
@@ -23,6 +24,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         argv,
         prog="avatar-station",
         description="The avatar (remote) station daemon.",
-        config_model=AvatarConfig,
+        load=toml_settings(AvatarConfig),
         make=_make,
     )

@@ -15,9 +15,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common import codec, keys
+from common import keys
 from common.dmp import Dmp
 from common.messages import JobRequest
+from common.station import Refusal, decode_sample
 
 log = logging.getLogger(__name__)
 
@@ -29,29 +30,19 @@ class Accepted:
     dmp: Dmp
 
 
-@dataclass(frozen=True)
-class Rejected:
-    job_id: str | None
-    reason: str
-    message: str
+Rejected = Refusal
+"""A refused job request: the job id its key names (None if the key does not parse), the reason code and
+a message (the station-wide :class:`common.station.Refusal`)."""
 
 
 def parse_job_request(key: str, payload: bytes, *, max_size: int) -> Accepted | Rejected:
-    """Validate one uplink JobRequest sample (never raises)."""
-    try:
-        link_key = keys.parse(key)
-    except ValueError as exc:
-        return Rejected(None, "bad_key", str(exc))
-    job_id = link_key.job_id
-    if link_key.kind != keys.Kind.JOB_REQUEST or job_id is None:
-        return Rejected(None, "bad_key", f"{key!r} is not a job request key")
-    try:
-        request = codec.decode(payload, expect=JobRequest, max_size=max_size)
-    except codec.WireError as exc:
-        where = f" ({exc.field})" if exc.field else ""
-        return Rejected(job_id, str(exc.reason), f"{exc.message}{where}")
-    if request.job_id != job_id:
-        return Rejected(job_id, "id_mismatch", f"the message's job_id {request.job_id} is not its key's")
+    """Validate one uplink JobRequest sample (never raises): key, decoding and ids as for every link
+    message (:func:`common.station.decode_sample`), then the DMP."""
+    got = decode_sample(key, payload, JobRequest, max_size=max_size, kind=keys.Kind.JOB_REQUEST)
+    if isinstance(got, Refusal):
+        return got
+    request = got.message
+    job_id = request.job_id  # the key's: decode_sample checked that they agree
     try:
         dmp = request.dmp.to_dmp()
         _times, poses = dmp.rollout()

@@ -102,6 +102,19 @@ MESSAGE_TYPE: Final[dict[Kind, str]] = {
     Kind.HEARTBEAT_DOWN: "Heartbeat",
 }
 _UP_KINDS = frozenset({Kind.JOB_REQUEST, Kind.JOB_CANCEL, Kind.RESULT_ACK, Kind.HEARTBEAT_UP})
+PATTERN: Final[dict[Kind, str]] = {
+    Kind.JOB_REQUEST: JOB_REQUESTS,
+    Kind.JOB_CANCEL: JOB_CANCELS,
+    Kind.RESULT_ACK: RESULT_ACKS,
+    Kind.HEARTBEAT_UP: HEARTBEATS_UP,
+    Kind.JOB_ACK: JOB_ACKS,
+    Kind.JOB_STATUS: JOB_STATUSES,
+    Kind.JOB_RESULT: JOB_RESULTS,
+    Kind.WORLD: WORLD,
+    Kind.HEARTBEAT_DOWN: HEARTBEATS_DOWN,
+}
+"""The subscription pattern of each kind: every key :func:`parse` gives that kind matches it, and a key
+that matches it but does not parse is a malformed key of that kind."""
 
 
 @dataclass(frozen=True)

@@ -2,9 +2,10 @@
 
 No ``zenohd`` binary is needed: a Python process that opens a session in ``mode: "router"`` is a full
 Zenoh router (DESIGN §6). This is what each site's router runs in a deployment (``deploy/zenoh/*.json5``,
-``deploy/systemd/mmt-*-router.service``). It stops like the daemons do: SIGINT or SIGTERM closes the
-session (within ``--close-timeout`` seconds) and exits 0; a second signal exits at once. Exit codes:
-2 for a config Zenoh refuses or one that is not a router, 1 if the session cannot be opened.
+``deploy/systemd/mmt-*-router.service``). It runs like the daemons do (``common.service.run_daemon``):
+SIGINT or SIGTERM closes the session (within ``--close-timeout`` seconds) and exits 0; a second signal
+exits at once. Exit codes: 2 for a config Zenoh refuses or one that is not a router, 1 if the session
+cannot be opened.
 """
 
 from __future__ import annotations
@@ -13,13 +14,14 @@ import argparse
 import json
 import logging
 import sys
-import threading
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
 
-from common.service import configure_logging, install_signal_handlers
+from common.runner import close_within
+from common.service import run_daemon
 
 log = logging.getLogger("mmt.router")
 
@@ -36,35 +38,56 @@ def load_router_config(path: Path) -> zenoh.Config:
     return config
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="mmt-router", description="Run a Zenoh router from a JSON5 file.")
-    parser.add_argument("--config", type=Path, required=True, help="Zenoh config (JSON5), mode router")
-    parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING or ERROR")
+@dataclass(frozen=True)
+class RouterSettings:
+    config: zenoh.Config
+    close_timeout: float
+
+
+class RouterDaemon:
+    """The router session as a daemon: opened by :meth:`start`, closed within ``close_timeout``."""
+
+    def __init__(self, settings: RouterSettings) -> None:
+        self.config = settings.config
+        self.close_timeout = settings.close_timeout
+        self.session: zenoh.Session | None = None
+        self.failure: str | None = None  # a router has no threads of its own to give up on
+
+    def start(self) -> RouterDaemon:
+        try:
+            self.session = zenoh.open(self.config)
+        except zenoh.ZError as exc:
+            raise RuntimeError(f"cannot open the router session: {exc}") from None
+        listen = json.loads(self.config.get_json("listen/endpoints"))
+        connect = json.loads(self.config.get_json("connect/endpoints"))
+        log.info("router %s up; listen %s, connect %s", self.session.zid(), listen, connect)
+        return self
+
+    def close(self) -> None:
+        if self.session is not None:
+            close_within(self.session.close, self.close_timeout, "the router session")
+            self.session = None
+
+
+def _arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--close-timeout", type=float, default=5.0, help="seconds to wait for the close")
-    args = parser.parse_args(argv)
-    try:
-        config = load_router_config(args.config)
-    except ValueError as exc:
-        print(f"mmt-router: {exc}", file=sys.stderr)
-        return 2
-    configure_logging(args.log_level)
-    stop = threading.Event()
-    install_signal_handlers(stop)
-    try:
-        session = zenoh.open(config)
-    except zenoh.ZError as exc:
-        log.error("cannot open the router session: %s", exc)
-        return 1
-    listen = json.loads(config.get_json("listen/endpoints"))
-    connect = json.loads(config.get_json("connect/endpoints"))
-    log.info("router %s up; listen %s, connect %s", session.zid(), listen, connect)
-    stop.wait()
-    closer = threading.Thread(target=session.close, name="zenoh-close", daemon=True)
-    closer.start()
-    closer.join(args.close_timeout)
-    if closer.is_alive():
-        log.warning("the router session did not close within %.1f s; leaving it", args.close_timeout)
-    return 0
+
+
+def _load(args: argparse.Namespace) -> RouterSettings:
+    return RouterSettings(load_router_config(args.config), args.close_timeout)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_daemon(
+        argv,
+        prog="mmt-router",
+        description="Run a Zenoh router from a JSON5 file.",
+        load=_load,
+        make=RouterDaemon,
+        arguments=_arguments,
+        config_help="Zenoh config (JSON5), mode router",
+        config_required=True,
+    )
 
 
 if __name__ == "__main__":

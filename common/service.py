@@ -1,9 +1,10 @@
-"""Running a long-lived process: logging, signals, and an HTTP server beside the work.
+"""Running a long-lived process: its command line, logging, signals, and an HTTP server beside the work.
 
-Nothing here knows what the process does; the station daemons and the relay share it so that they stop the
-same way (DESIGN §3, STYLE "daemons"): SIGINT and SIGTERM set one shutdown event, a second signal forces
-an immediate exit with ``128 + signum``. The HTTP server (uvicorn) runs in a thread of its own, so the
-main thread keeps the signal handlers and the work never waits on a request.
+Nothing here knows what the process does; the station daemons, the relay and the site router all run
+through :func:`run_daemon`, so that they start, fail and stop the same way (DESIGN §3, STYLE "daemons"):
+SIGINT and SIGTERM set one shutdown event, a second signal forces an immediate exit with ``128 + signum``.
+The HTTP server (uvicorn) runs in a thread of its own, so the main thread keeps the signal handlers and the
+work never waits on a request. Threads, timers and closing within a time are :mod:`common.runner`.
 """
 
 from __future__ import annotations
@@ -25,10 +26,11 @@ import uvicorn
 from fastapi import Header, HTTPException
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from common.settings import SettingsError, load_toml
+from common.settings import load_toml
 
 log = logging.getLogger(__name__)
-C = TypeVar("C", bound=BaseModel)
+C = TypeVar("C")
+M = TypeVar("M", bound=BaseModel)
 
 
 def is_loopback(host: str) -> bool:
@@ -96,10 +98,14 @@ def configure_logging(level: str = "INFO") -> None:
 
 
 def install_signal_handlers(stop: threading.Event) -> None:
-    """SIGINT/SIGTERM set ``stop``; a second one exits at once with ``128 + signum``."""
+    """SIGINT/SIGTERM set ``stop``; a second one exits at once with ``128 + signum`` (counted by signal,
+    so a daemon that set ``stop`` itself can still be stopped cleanly by the first one)."""
+    received = 0
 
     def handler(signum: int, _frame: object) -> None:
-        if stop.is_set():
+        nonlocal received
+        received += 1
+        if received > 1:
             os._exit(128 + signum)
         stop.set()
 
@@ -146,9 +152,24 @@ class HttpServer:
 
 
 class Daemon(Protocol):
+    """What :func:`run_daemon` runs: opened by :meth:`start`, undone by :meth:`close` (which bounds its own
+    waits), and :attr:`failure` set when it stopped itself (a thread it could not keep running)."""
+
     def start(self) -> object: ...
 
     def close(self) -> None: ...
+
+    @property
+    def failure(self) -> str | None: ...
+
+
+def toml_settings(model: type[M]) -> Callable[[argparse.Namespace], M]:
+    """The usual way to read a daemon's settings: ``--config F`` as TOML into ``model``, or its defaults."""
+
+    def load(args: argparse.Namespace) -> M:
+        return load_toml(model, args.config) if args.config else model()
+
+    return load
 
 
 def run_daemon(
@@ -156,20 +177,34 @@ def run_daemon(
     *,
     prog: str,
     description: str,
-    config_model: type[C],
+    load: Callable[[argparse.Namespace], C],
     make: Callable[[C], Daemon],
+    arguments: Callable[[argparse.ArgumentParser], None] | None = None,
+    config_help: str = "settings (TOML); defaults for everything not given",
+    config_required: bool = False,
+    poll: float = 0.2,
 ) -> int:
-    """The whole life of a station daemon: ``--config F`` (TOML, validated: exit 2 naming the field),
-    logging, signal handlers, start (exit 1 if it cannot), run until the first SIGINT/SIGTERM, close."""
+    """The whole life of a daemon.
+
+    The command line is ``--config F``, ``--log-level LEVEL`` (else the settings' ``log_level``, else INFO)
+    and whatever ``arguments`` adds; ``load`` turns it into settings (a :class:`SettingsError` or
+    ``ValueError`` exits 2 with the message, which names the field). Then logging, the signal handlers,
+    ``make``, ``start`` (exit 1 if it cannot), and the wait: until the first SIGINT/SIGTERM (exit 0 after
+    :meth:`Daemon.close`), or until the daemon reports a :attr:`Daemon.failure` (looked at every ``poll``
+    seconds; logged, closed, exit 1, so that a service manager restarts it).
+    """
     parser = argparse.ArgumentParser(prog=prog, description=description)
-    parser.add_argument("--config", type=Path, help="settings (TOML); defaults for everything not given")
+    parser.add_argument("--config", type=Path, required=config_required, help=config_help)
+    parser.add_argument("--log-level", help="DEBUG, INFO, WARNING or ERROR (default: the settings' or INFO)")
+    if arguments is not None:
+        arguments(parser)
     args = parser.parse_args(argv)
     try:
-        config = load_toml(config_model, args.config) if args.config else config_model()
-    except SettingsError as exc:
+        config = load(args)
+    except ValueError as exc:  # SettingsError is one
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
-    configure_logging(str(getattr(config, "log_level", "INFO")))
+    configure_logging(str(args.log_level or getattr(config, "log_level", "INFO")))
     stop = threading.Event()
     install_signal_handlers(stop)
     daemon = make(config)
@@ -180,7 +215,11 @@ def run_daemon(
         daemon.close()
         return 1
     try:
-        stop.wait()
+        while not stop.wait(poll) and daemon.failure is None:
+            pass
     finally:
         daemon.close()
+    if daemon.failure is not None:
+        log.error("%s stopped itself: %s", prog, daemon.failure)
+        return 1
     return 0

@@ -9,7 +9,6 @@ encoding with the message type.
 from __future__ import annotations
 
 import contextlib
-import logging
 import queue
 import threading
 from dataclasses import dataclass
@@ -19,9 +18,8 @@ import zenoh
 
 from common import codec
 from common.messages import WireMessage
+from common.runner import close_within
 from common.zenoh_config import ZenohSettings, open_session
-
-log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -84,20 +82,15 @@ class Transport:
         if session is None:
             return
         self.inbox.put(None)
-        done = threading.Event()
+        keep = list(self._keep)
 
         def _close() -> None:
-            try:
-                for item in self._keep:
-                    with contextlib.suppress(Exception):  # best effort at shutdown
-                        item.undeclare()
-                session.close()
-            finally:
-                done.set()
+            for item in keep:
+                with contextlib.suppress(Exception):  # best effort at shutdown
+                    item.undeclare()
+            session.close()
 
-        threading.Thread(target=_close, name="zenoh-close", daemon=True).start()
-        if not done.wait(self.close_timeout):
-            log.warning("Zenoh session did not close within %.1f s; leaving it", self.close_timeout)
+        close_within(_close, self.close_timeout, "the Zenoh session")
 
     def __enter__(self) -> Transport:
         return self

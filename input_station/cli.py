@@ -1,14 +1,15 @@
 """``input-station [--config F]``: the operator daemon (``python -m input_station`` is the same).
 
 Runs until SIGINT or SIGTERM (the first stops it cleanly, exit code 0; a second exits at once). A bad
-config stops start-up with exit code 2 and a message naming the field.
+config stops start-up with exit code 2 and a message naming the field; a thread the daemon cannot keep
+running stops it with exit code 1 (``common.service.run_daemon``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
-from common.service import Daemon, run_daemon
+from common.service import Daemon, run_daemon, toml_settings
 from input_station.config import InputConfig
 
 
@@ -23,6 +24,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         argv,
         prog="input-station",
         description="The input (operator) station daemon.",
-        config_model=InputConfig,
+        load=toml_settings(InputConfig),
         make=_make,
     )

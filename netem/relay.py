@@ -8,7 +8,10 @@ control and express flag preserved. Nothing else crosses. Message contents are n
 Threads. Zenoh callbacks only stamp the arrival time, copy the sample and enqueue it. One scheduler thread
 owns the link models and a heap of due deliveries: it pulls arrivals, runs them through the model, and
 publishes each copy when it falls due (waiting on the inbox with the time to the next due copy as the
-timeout, so it wakes for whichever comes first). The stats queryable only reads counters under a lock.
+timeout, so it wakes for whichever comes first). It runs under a :class:`common.runner.Supervisor`: if it
+raises it is logged and restarted (the heap survives), and if it keeps failing the relay reports
+:attr:`Relay.failure` instead of silently forwarding nothing. The stats queryable only reads counters
+under a lock. Each session is closed within ``close_timeout`` (:func:`common.runner.close_within`).
 
 Stats. Each side answers a Zenoh query on ``mmt/netem/stats`` (``common.keys.NETEM_STATS``) with a JSON
 object (encoding ``application/json``)::
@@ -41,6 +44,7 @@ from typing import Any
 import zenoh
 
 from common import keys
+from common.runner import Supervisor, close_within
 from common.zenoh_config import is_matching, open_session, wait_matching
 from netem.config import RelayConfig
 from netem.scenario import Direction, LinkSet, Scenario, load_scenario
@@ -104,7 +108,9 @@ class Relay:
         self._sessions: dict[str, zenoh.Session] = {}
         self._probes: dict[str, zenoh.Publisher] = {}
         self._keep: list[Any] = []  # subscribers and queryables, alive as long as the relay
-        self._thread: threading.Thread | None = None
+        self._stopping = threading.Event()
+        self._supervisor = Supervisor(self._stopping, owner="relay")
+        self._started = False
         self._t0 = 0.0
         self._closed = False
 
@@ -130,8 +136,8 @@ class Relay:
         except BaseException:
             self._close_sessions()
             raise
-        self._thread = threading.Thread(target=self._run, name="netem-scheduler", daemon=True)
-        self._thread.start()
+        self._started = True
+        self._supervisor.spawn("netem-scheduler", self._run)
         log.info(
             "relay up: scenario %s (expected one-way delay %.3f s), seed %d",
             self.scenario.name,
@@ -147,16 +153,20 @@ class Relay:
             return
         self._closed = True
         timeout = self.config.close_timeout if timeout is None else timeout
-        if self._thread is not None:
+        self._stopping.set()
+        if self._started:
             self._inbox.put(_STOP)
-            self._thread.join(timeout)
-            if self._thread.is_alive():
-                log.warning("scheduler thread did not stop within %.1f s", timeout)
+            self._supervisor.join(timeout)
         for item in self._heap:
             self._stats.abandoned(item.arrival.direction)
         self._heap.clear()
         self._close_sessions(timeout)
         log.info("relay closed")
+
+    @property
+    def failure(self) -> str | None:
+        """Why the relay stopped forwarding (its scheduler thread kept failing), or None."""
+        return self._supervisor.failure
 
     def __enter__(self) -> Relay:
         return self.start()
@@ -285,11 +295,7 @@ class Relay:
     def _close_sessions(self, timeout: float | None = None) -> None:
         timeout = self.config.close_timeout if timeout is None else timeout
         for side, session in list(self._sessions.items()):
-            closer = threading.Thread(target=session.close, name=f"netem-close-{side}", daemon=True)
-            closer.start()
-            closer.join(timeout)
-            if closer.is_alive():
-                log.warning("the %s session did not close within %.1f s; leaving it", side, timeout)
+            close_within(session.close, timeout, f"the {side} session")
         self._sessions.clear()
         self._probes.clear()
         self._keep.clear()
