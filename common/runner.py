@@ -152,7 +152,7 @@ class Supervisor:
                 slot.last_error = f"{type(exc).__name__}: {exc}"
                 log.exception("%s: the %s thread died", self.owner, slot.name)
                 self._give_up(f"the {slot.name} thread died ({slot.last_error})")
-                raise
+                return  # recorded and logged; re-raising would only print it again
             else:
                 if not self.stop.is_set():
                     slot.last_error = "returned while the daemon was running"
