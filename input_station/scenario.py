@@ -193,6 +193,28 @@ def write_configs(layout: Layout, opts: RunOptions) -> dict[str, Path]:
 
 
 # ---------------------------------------------------------------------------------------------- processes
+def stop_process(proc: subprocess.Popen[bytes], timeout: float = 20.0) -> int:
+    """Stop a daemon the way its service manager would: SIGTERM, wait up to ``timeout`` seconds, then
+    SIGKILL; its exit code (negative: the signal that ended it)."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
+    return proc.returncode
+
+
+def log_tail(path: Path, lines: int = 15) -> str:
+    """The last ``lines`` lines of a daemon's log file (``(no log)`` if there is none)."""
+    try:
+        text = path.read_text(errors="replace").splitlines()
+    except OSError:
+        return "(no log)"
+    return "\n".join(text[-lines:])
+
+
 class Daemons:
     """The three daemons as subprocesses, logs in the work folder; stopped with SIGTERM."""
 
@@ -229,24 +251,11 @@ class Daemons:
                 )
 
     def log_tail(self, name: str, lines: int = 15) -> str:
-        try:
-            text = (self.workdir / f"{name}.log").read_text(errors="replace").splitlines()
-        except OSError:
-            return "(no log)"
-        return "\n".join(text[-lines:])
+        return log_tail(self.workdir / f"{name}.log", lines)
 
     def stop(self, name: str, timeout: float = 20.0) -> int | None:
         proc = self.procs.get(name)
-        if proc is None:
-            return None
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(5)
-        return proc.returncode
+        return None if proc is None else stop_process(proc, timeout)
 
     def kill(self, name: str) -> int | None:
         """SIGKILL a daemon (a crash: no clean-up runs) and reap it; :meth:`start` brings it back."""

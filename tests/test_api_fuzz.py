@@ -38,7 +38,7 @@ from input_station.api import DemonstrationUpload, create_app
 from input_station.config import InputConfig
 from input_station.daemon import InputDaemon
 from input_station.demos import to_csv
-from input_station.scenario import RunOptions, Stack, http_json, wait_until
+from input_station.scenario import Stack, http_json, wait_until
 
 EXAMPLES = 40
 """Examples per operation, generation mode and authorisation in the default suite..."""
@@ -108,21 +108,18 @@ def _load(name: str, url: str, token: str, job_id: str, patch: Callable[[dict[st
 
 
 @pytest.fixture(scope="module")
-def apis() -> Iterator[dict[str, Api]]:
-    stack = Stack(RunOptions("lan", workers=0, quiet=True))
-    with stack:
-        # One real job, known at both sites, so that generated requests may name a job that exists.
-        job_id = stack.submit("box")["job_id"]
-        wait_until(lambda: stack.avatar_job(job_id), 60.0, "the job to reach the avatar")
-        yield {
-            "avatar": _load("avatar", stack.avatar_url, stack.token, job_id, lambda spec: None),
-            "input": _load("input", stack.input_url, stack.token, job_id, describe_demonstration_body),
-        }
-        for api in ("avatar", "input"):  # the daemons survived the fuzz
-            url = stack.avatar_url if api == "avatar" else stack.input_url
-            assert http_json("GET", f"{url}/health")["status"] == "ok"
-    assert stack.exit_codes == {"avatar": 0, "input": 0, "netem": 0}, stack.exit_codes
-    stack.cleanup()
+def apis(lan_stack: Stack) -> Iterator[dict[str, Api]]:
+    """Both APIs of a linked stack (which must stop cleanly afterwards: the ``lan_stack`` fixture)."""
+    # One real job, known at both sites, so that generated requests may name a job that exists.
+    job_id = lan_stack.submit("box")["job_id"]
+    wait_until(lambda: lan_stack.avatar_job(job_id), 60.0, "the job to reach the avatar")
+    yield {
+        "avatar": _load("avatar", lan_stack.avatar_url, lan_stack.token, job_id, lambda spec: None),
+        "input": _load("input", lan_stack.input_url, lan_stack.token, job_id, describe_demonstration_body),
+    }
+    for api in ("avatar", "input"):  # the daemons survived the fuzz
+        url = lan_stack.avatar_url if api == "avatar" else lan_stack.input_url
+        assert http_json("GET", f"{url}/health")["status"] == "ok"
 
 
 def _operations(api: Api) -> list[APIOperation]:

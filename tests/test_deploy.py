@@ -22,7 +22,6 @@ import json
 import os
 import re
 import shutil
-import signal
 import subprocess
 import sys
 import threading
@@ -30,6 +29,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pytest
 import zenoh
@@ -48,6 +48,9 @@ from common.zenoh_config import (
 from input_station.config import InputConfig
 from netem.config import RelayConfig
 from netem.scenario import load_scenario
+
+if TYPE_CHECKING:
+    from tests.conftest import DaemonLauncher, DaemonProcess
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
@@ -127,11 +130,8 @@ def certs(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture
-def hosts(certs: Path, tmp_path: Path) -> Hosts:
-    def port() -> int:
-        return int(free_loopback_endpoint().rsplit(":", 1)[1])
-
-    return Hosts(certs=certs, state=tmp_path, ports={"input": port(), "avatar": port()})
+def hosts(certs: Path, tmp_path: Path, free_port: Callable[[], int]) -> Hosts:
+    return Hosts(certs=certs, state=tmp_path, ports={"input": free_port(), "avatar": free_port()})
 
 
 def write_router(hosts: Hosts, site: str, folder: Path, **replace: str) -> Path:
@@ -248,35 +248,16 @@ def test_routers_and_stations_agree_on_the_delay() -> None:
 
 
 # ------------------------------------------------------------------------------------------- routers for real
-class RouterProcess:
+def start_router(daemon_process: DaemonLauncher, config: Path) -> DaemonProcess:
     """``python -m common.router --config FILE`` as a child process, its log beside the file."""
-
-    def __init__(self, config: Path) -> None:
-        self.log = config.with_suffix(".log")
-        with open(self.log, "wb") as log:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", "common.router", "--config", str(config)],
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                cwd=ROOT,
-            )
-
-    def stop(self, timeout: float = 20.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        return self.proc.returncode
+    return daemon_process("common.router", "--config", str(config), log=config.with_suffix(".log"))
 
 
-def open_when_up(settings: ZenohSettings, router: RouterProcess, timeout: float = 30.0) -> zenoh.Session:
+def open_when_up(settings: ZenohSettings, router: DaemonProcess, timeout: float = 30.0) -> zenoh.Session:
     """A client session, retried until its router listens (a client cannot open without one)."""
     deadline = time.monotonic() + timeout
     while True:
-        assert router.proc.poll() is None, router.log.read_text()
+        assert router.alive(), router.text()
         try:
             return open_session(settings)
         except zenoh.ZError:
@@ -325,18 +306,23 @@ def deliver(session: zenoh.Session, key: str, arrived: Callable[[], object], tim
 
 
 @pytest.fixture
-def routers(hosts: Hosts, tmp_path: Path) -> Iterator[dict[str, RouterProcess]]:
-    procs = {site: RouterProcess(write_router(hosts, site, tmp_path)) for site in ("avatar", "input")}
+def routers(
+    hosts: Hosts, tmp_path: Path, daemon_process: DaemonLauncher
+) -> Iterator[dict[str, DaemonProcess]]:
+    procs = {
+        site: start_router(daemon_process, write_router(hosts, site, tmp_path))
+        for site in ("avatar", "input")
+    }
     try:
         yield procs
     finally:
         codes = {site: p.stop() for site, p in procs.items()}
-        assert codes == {"avatar": 0, "input": 0}, {s: p.log.read_text()[-2000:] for s, p in procs.items()}
+        assert codes == {"avatar": 0, "input": 0}, {s: p.text()[-2000:] for s, p in procs.items()}
 
 
 @needs_openssl
 def test_the_deploy_routers_link_over_mtls_carry_each_direction_and_refuse_the_other(
-    hosts: Hosts, tmp_path: Path, routers: dict[str, RouterProcess]
+    hosts: Hosts, tmp_path: Path, routers: dict[str, DaemonProcess]
 ) -> None:
     inp = open_when_up(station_zenoh(hosts, "input-station", tmp_path), routers["input"])
     av = open_when_up(station_zenoh(hosts, "avatar-station", tmp_path), routers["avatar"])
@@ -636,7 +622,12 @@ class DelayProxy:
     [(None, "as written", True), (2.5, "recomputed", True), (2.5, "as written", False)],
 )
 def test_the_tls_router_link_holds_a_transport_delay_with_timeouts_from_it(
-    hosts: Hosts, tmp_path: Path, delay: float | None, timeouts: str, links: bool
+    hosts: Hosts,
+    tmp_path: Path,
+    daemon_process: DaemonLauncher,
+    delay: float | None,
+    timeouts: str,
+    links: bool,
 ) -> None:
     d = stated_delay(ROUTERS["input"].read_text()) if delay is None else delay
     written = link_timeouts(stated_delay(ROUTERS["input"].read_text()))
@@ -647,10 +638,10 @@ def test_the_tls_router_link_holds_a_transport_delay_with_timeouts_from_it(
         f"lease: {written.lease_ms}": f"lease: {t.lease_ms}",
     }
     proxy = DelayProxy(hosts.ports["avatar"], d)
-    avatar = RouterProcess(write_router(hosts, "avatar", tmp_path, **replace))
+    avatar = start_router(daemon_process, write_router(hosts, "avatar", tmp_path, **replace))
     # The operator site's router dials the avatar's through the proxy.
     dial = {hosts.endpoint("avatar"): f"tls/localhost:{proxy.port}"}
-    inp_router = RouterProcess(write_router(hosts, "input", tmp_path, **dial, **replace))
+    inp_router = start_router(daemon_process, write_router(hosts, "input", tmp_path, **dial, **replace))
     sessions: list[zenoh.Session] = []
     try:
         inp = open_when_up(station_zenoh(hosts, "input-station", tmp_path), inp_router)

@@ -22,7 +22,7 @@ import tempfile
 import threading
 import time
 import urllib.request
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -50,9 +50,11 @@ CHROMIUM_FLAGS = (
 
 # ---------------------------------------------------------------------------------------------- routes
 @pytest.fixture(scope="module")
-def station(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[InputDaemon, str]]:
+def station(
+    tmp_path_factory: pytest.TempPathFactory, free_port: Callable[[], int]
+) -> Iterator[tuple[InputDaemon, str]]:
     """A real input station (no avatar behind it) with the device stream, HTTP on a free port."""
-    port = int(free_loopback_endpoint().rsplit(":", 1)[1])
+    port = free_port()
     config = InputConfig(
         store=tmp_path_factory.mktemp("display") / "input.sqlite",
         zenoh=ZenohSettings(listen=[free_loopback_endpoint()]),

@@ -56,7 +56,6 @@ from avatar_station.api import create_app
 from avatar_station.config import AvatarConfig
 from avatar_station.daemon import AvatarDaemon
 from avatar_station.intake import Accepted, Rejected, parse_job_request
-from avatar_station.pipeline import Pipeline
 from common import codec, keys
 from common import messages as m
 from common.codec import Reason, WireError
@@ -614,15 +613,7 @@ class Avatar:
         )
         self.daemon = AvatarDaemon(config)
         d = self.daemon
-        d.pipeline = Pipeline(
-            store=d.store,
-            robot=d.robot,
-            farm=config.farm,
-            world=config.world,
-            settings=config.pipeline,
-            notify=d.publish_job,
-            clock=d.clock,
-        )  # never started: jobs stay queued, cancels go straight to the store
+        d.pipeline = d.new_pipeline()  # never started: jobs stay queued, cancels go straight to the store
         self.transport = RecordingTransport()
         d.transport = self.transport  # type: ignore[assignment]
         self.reader = sqlite3.connect(f"file:{config.store}?mode=ro", uri=True)

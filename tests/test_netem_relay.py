@@ -18,6 +18,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pytest
 import zenoh
@@ -27,6 +28,9 @@ from common.zenoh_config import ZenohSettings, free_loopback_endpoint, open_sess
 from netem.config import RelayConfig
 from netem.relay import Relay
 from netem.scenario import BernoulliSpec, LinkSpec, RuleSpec, Scenario
+
+if TYPE_CHECKING:
+    from tests.conftest import DaemonLauncher, DaemonProcess
 
 ROOT = Path(__file__).resolve().parents[1]
 UP_DELAY = 0.2
@@ -227,11 +231,11 @@ def test_relay_started_first_connects_later_and_after_a_station_restart() -> Non
 
 
 # ---------------------------------------------------------------------------------------------- the daemon
-def _wait_for_stats(session: zenoh.Session, proc: subprocess.Popen[bytes], timeout: float) -> dict:
+def _wait_for_stats(session: zenoh.Session, proc: DaemonProcess, timeout: float) -> dict:
     """Ask for the relay's stats until it answers (each query itself waits up to 1 s)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else "relay exited"
+        assert proc.alive(), proc.tail()
         for reply in session.get(keys.NETEM_STATS, timeout=1.0):
             if reply.ok is not None:
                 return json.loads(reply.ok.payload.to_bytes())
@@ -239,7 +243,9 @@ def _wait_for_stats(session: zenoh.Session, proc: subprocess.Popen[bytes], timeo
 
 
 @pytest.mark.parametrize("stop_signal", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
-def test_daemon_relays_and_stops_cleanly(tmp_path: Path, stop_signal: signal.Signals) -> None:
+def test_daemon_relays_and_stops_cleanly(
+    tmp_path: Path, stop_signal: signal.Signals, daemon_process: DaemonLauncher
+) -> None:
     e_in, e_av = free_loopback_endpoint(), free_loopback_endpoint()
     inp = open_session(ZenohSettings(listen=[e_in]))
     ava = open_session(ZenohSettings(listen=[e_av]))
@@ -251,14 +257,7 @@ def test_daemon_relays_and_stops_cleanly(tmp_path: Path, stop_signal: signal.Sig
         f'seed = 1\nstats_file = "{stats_file}"\nstats_interval = 60\n'
         f'[input]\nconnect = ["{e_in}"]\n[avatar]\nconnect = ["{e_av}"]\n'
     )
-    env = os.environ | {"PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "netem", "--scenario", "lan", "--config", str(cfg)],
-        cwd=ROOT,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-    )
+    proc = daemon_process("netem", "--scenario", "lan", "--config", str(cfg))
     try:
         stats = _wait_for_stats(inp, proc, timeout=30.0)
         assert stats["scenario"] == "lan"
@@ -266,16 +265,12 @@ def test_daemon_relays_and_stops_cleanly(tmp_path: Path, stop_signal: signal.Sig
         assert wait_matching(pub, 10.0)
         pub.put(b"beat")
         assert inbox.wait_for(lambda g: g.key == keys.heartbeat_up()).payload == b"beat"
-        proc.send_signal(stop_signal)
-        _, err = proc.communicate(timeout=20.0)
-        assert proc.returncode == 0, err.decode()
-        assert b"relay closed" in err
+        proc.proc.send_signal(stop_signal)
+        assert proc.wait(timeout=20.0) == 0, proc.text()
+        assert "relay closed" in proc.text()
         final = json.loads(stats_file.read_text())
         assert final["up"]["delivered"] == 1 and final["up"]["unheard"] == 0
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
         inp.close()
         ava.close()
 

@@ -22,7 +22,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from types import ModuleType
 
@@ -46,6 +46,7 @@ from common import dmp
 from common.operator import scripted_demo, split_demo
 from common.scene import OBJECTS
 from common.settings import SettingsError, parse_toml
+from input_station.scenario import stop_process
 from tests.test_farm import Demo, _assert_identical, _batch, _learning_costs
 
 BOX = OBJECTS["box"].default_pose
@@ -66,12 +67,6 @@ class Cluster:
             f"--- {p.name}\n{p.read_text(errors='replace')[-3000:]}"
             for p in sorted(self.temp_dir.glob("*.log"))
         )
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _ray_cli() -> list[str]:
@@ -129,13 +124,7 @@ def _stop(cluster: Cluster) -> list[tuple[int, str]]:
     survives (nothing, or the assertion below fails)."""
     sessions = {p.pid for p in cluster.nodes}
     for process in reversed(cluster.nodes):
-        if process.poll() is None:
-            process.send_signal(signal.SIGTERM)
-            try:
-                process.wait(STOP_TIMEOUT)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait(STOP_TIMEOUT)
+        stop_process(process, STOP_TIMEOUT)
     end = time.monotonic() + STOP_TIMEOUT
     while (left := _session_processes(sessions)) and time.monotonic() < end:
         for pid, _name in left:
@@ -151,12 +140,12 @@ def ray_module() -> ModuleType:
 
 
 @pytest.fixture(scope="module")
-def cluster(ray_module: ModuleType) -> Iterator[Cluster]:
+def cluster(ray_module: ModuleType, free_port: Callable[[], int]) -> Iterator[Cluster]:
     temp_dir = Path(tempfile.mkdtemp(prefix="mmt-ray-"))  # short: Ray's unix socket paths live under it
     token = secrets.token_hex(32)
     env = {k: v for k, v in os.environ.items() if k not in ("RAY_ADDRESS", "RAY_AUTH_TOKEN_PATH")}
     env.update(RAY_AUTH_TOKEN=token, RAY_USAGE_STATS_ENABLED="0")
-    port = _free_port()
+    port = free_port()
     cluster = Cluster(f"127.0.0.1:{port}", [], temp_dir)
     common = [
         "--block",
@@ -178,14 +167,14 @@ def cluster(ray_module: ModuleType) -> Iterator[Cluster]:
                 "--head",
                 f"--port={port}",
                 "--include-dashboard=false",
-                f"--dashboard-agent-listen-port={_free_port()}",
+                f"--dashboard-agent-listen-port={free_port()}",
             ]
             if importlib.util.find_spec("grpc") is not None:
                 # Ray Client's server (installed with ray[default] or ray[client]) would take port 10001;
                 # the plain ray package has none, and refuses the option.
-                head.append(f"--ray-client-server-port={_free_port()}")
+                head.append(f"--ray-client-server-port={free_port()}")
             _start_node([*head, *common], temp_dir / "head.log", env, cluster, port)
-            worker = [f"--address={cluster.address}", f"--dashboard-agent-listen-port={_free_port()}"]
+            worker = [f"--address={cluster.address}", f"--dashboard-agent-listen-port={free_port()}"]
             _start_node([*worker, *common], temp_dir / "worker.log", env, cluster, None)
             yield cluster
         finally:

@@ -15,14 +15,12 @@ import time
 import urllib.error
 import urllib.request
 import uuid
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from avatar_station.config import AvatarConfig
 from avatar_station.daemon import AvatarDaemon
-from avatar_station.pipeline import Pipeline
 from common import codec, keys
 from common.messages import JobRequest
 from common.operator import scripted_demo
@@ -30,7 +28,7 @@ from common.render import FRAME_SIZE, GAP, STRIP_MOMENTS
 from common.transport import Received, Transport
 from common.zenoh_config import ZenohSettings, wait_matching
 from input_station.demos import encode_job
-from input_station.scenario import RunOptions, Stack
+from input_station.scenario import Stack
 
 PNG = b"\x89PNG\r\n\x1a\n"
 STRIP_WIDTH = len(STRIP_MOMENTS) * FRAME_SIZE[1] + (len(STRIP_MOMENTS) - 1) * GAP
@@ -56,50 +54,42 @@ def _skip_without_gl(status: int, body: bytes) -> None:
         pytest.skip(f"no offscreen OpenGL here: {json.loads(body)['detail']}")
 
 
-@pytest.fixture(scope="module")
-def stack() -> Iterator[Stack]:
-    s = Stack(RunOptions("lan", workers=0, quiet=True))
-    with s:
-        yield s
-    s.cleanup()
-
-
-def test_render_of_a_deployed_job_on_the_real_daemons(stack: Stack) -> None:
-    job_id = stack.submit("box")["job_id"]
-    view = stack.follow(job_id, timeout=180)
+def test_render_of_a_deployed_job_on_the_real_daemons(lan_stack: Stack) -> None:
+    job_id = lan_stack.submit("box")["job_id"]
+    view = lan_stack.follow(job_id, timeout=180)
     assert view["result"]["state"] == "succeeded"
-    status, ctype, body = _get(f"{stack.avatar_url}/jobs/{job_id}/render")
+    status, ctype, body = _get(f"{lan_stack.avatar_url}/jobs/{job_id}/render")
     _skip_without_gl(status, body)
     assert status == 200, body[:300]
     assert ctype == "image/png" and body.startswith(PNG)
     assert _png_size(body) == (STRIP_WIDTH, FRAME_SIZE[0])
-    again = _get(f"{stack.avatar_url}/jobs/{job_id}/render")
+    again = _get(f"{lan_stack.avatar_url}/jobs/{job_id}/render")
     assert again[0] == 200 and again[2] == body  # the same grasp, the same picture
 
-    status, ctype, body = _get(f"{stack.avatar_url}/jobs/{uuid.uuid4()}/render")
+    status, ctype, body = _get(f"{lan_stack.avatar_url}/jobs/{uuid.uuid4()}/render")
     assert status == 404 and ctype.startswith("application/json") and "no job" in json.loads(body)["detail"]
 
 
-def test_a_rejected_job_has_nothing_to_render(stack: Stack) -> None:
+def test_a_rejected_job_has_nothing_to_render(lan_stack: Stack) -> None:
     """A request the avatar refuses (an unknown schema version) is stored as rejected: 409, not a crash."""
-    assert stack.layout is not None
+    assert lan_stack.layout is not None
     job_id = str(uuid.uuid4())
     good = encode_job(scripted_demo("box"), "box", [0.0, 0.0, 0.035, 0.0, 0.0, 0.0])
     bad = JobRequest.model_construct(**{**dict(good), "schema_version": 99, "job_id": job_id})
-    probe = Transport(ZenohSettings(mode="client", connect=[stack.layout.input_endpoint]))
+    probe = Transport(ZenohSettings(mode="client", connect=[lan_stack.layout.input_endpoint]))
     try:
         pub = probe.publisher(keys.job_request(job_id))
         assert wait_matching(pub, 10.0), "the relay's uplink subscriber is not visible"
         pub.put(codec.encode(bad))
         deadline = time.monotonic() + 60
-        while _get(f"{stack.avatar_url}/jobs/{job_id}")[0] != 200 and time.monotonic() < deadline:
+        while _get(f"{lan_stack.avatar_url}/jobs/{job_id}")[0] != 200 and time.monotonic() < deadline:
             time.sleep(0.2)
     finally:
         probe.close()
-    status, ctype, body = _get(f"{stack.avatar_url}/jobs/{job_id}/render")
+    status, ctype, body = _get(f"{lan_stack.avatar_url}/jobs/{job_id}/render")
     assert status == 409 and ctype.startswith("application/json")
     assert "no planned trajectory" in json.loads(body)["detail"]
-    assert _get(f"{stack.avatar_url}/health")[0] == 200
+    assert _get(f"{lan_stack.avatar_url}/health")[0] == 200
 
 
 def test_render_states_in_process_409_then_503_without_gl_then_200(
@@ -111,15 +101,7 @@ def test_render_states_in_process_409_then_503_without_gl_then_200(
 
     config = AvatarConfig.model_validate({"store": tmp_path / "avatar.sqlite", "farm": {"workers": 0}})
     daemon = AvatarDaemon(config)  # not started: no Zenoh, no HTTP server, no threads
-    daemon.pipeline = Pipeline(
-        store=daemon.store,
-        robot=daemon.robot,
-        farm=config.farm,
-        world=config.world,
-        settings=config.pipeline,
-        notify=daemon.publish_job,
-        clock=daemon.clock,
-    ).start()
+    daemon.pipeline = daemon.new_pipeline().start()
     try:
         request = encode_job(scripted_demo("box"), "box", [0.0, 0.0, 0.035, 0.0, 0.0, 0.0])
         payload = codec.encode(request)

@@ -25,7 +25,6 @@ import secrets
 import shutil
 import socket
 import subprocess
-import sys
 import threading
 import time
 import urllib.error
@@ -33,7 +32,7 @@ import urllib.request
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import pytest
 import zenoh
@@ -48,6 +47,9 @@ from common.zenoh_config import (
     site_access_control,
     wait_matching,
 )
+
+if TYPE_CHECKING:
+    from tests.conftest import DaemonLauncher, StationConfig
 
 OPENSSL = shutil.which("openssl")
 pytestmark = pytest.mark.skipif(OPENSSL is None, reason="the openssl command line tool is needed")
@@ -364,7 +366,6 @@ def test_a_station_cannot_publish_the_other_sites_direction(sites: Sites, side: 
 
 
 # ---------------------------------------------------------------------------------------------- HTTP exposure
-STATIONS = {"avatar": "avatar_station", "input": "input_station"}
 # What each API must guard (the test also finds any other state-changing route in the OpenAPI spec).
 GUARDED = {
     "avatar": {("post", "/jobs/{job_id}/cancel")},
@@ -372,35 +373,17 @@ GUARDED = {
 }
 
 
-def _station_config(tmp_path: Path, station: str, http: str) -> Path:
-    extra = "\n[farm]\nworkers = 0\n" if station == "avatar" else ""
-    path = tmp_path / f"{station}.toml"
-    path.write_text(
-        f'store = "{tmp_path / station}.sqlite"\nexpected_delay = 0.01\n'
-        f'[zenoh]\nlisten = ["{free_loopback_endpoint()}"]\n[http]\n{http}\n{extra}'
-    )
-    return path
-
-
-def _run_station(station: str, config: Path) -> subprocess.Popen[bytes]:
-    """The real daemon (``python -m <station> --config``), its output in ``<config>.log``."""
-    with open(config.with_suffix(".log"), "wb") as log:
-        return subprocess.Popen(
-            [sys.executable, "-m", STATIONS[station], "--config", str(config)],
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            cwd=config.parent,
-        )
-
-
 @pytest.mark.parametrize("station", ["avatar", "input"])
 def test_a_station_refuses_to_serve_http_beyond_loopback_without_a_token(
-    tmp_path: Path, station: str
+    tmp_path: Path,
+    station: Literal["avatar", "input"],
+    station_config: StationConfig,
+    daemon_process: DaemonLauncher,
 ) -> None:
-    config = _station_config(tmp_path, station, 'host = "0.0.0.0"\nport = 0')
-    proc = _run_station(station, config)
+    config = station_config(station, tmp_path, http={"host": "0.0.0.0", "port": 0})
+    proc = daemon_process.station(station, config)
     assert proc.wait(timeout=60) == 2
-    text = config.with_suffix(".log").read_text()
+    text = proc.text()
     assert f"{config}: http: " in text and "http.token" in text and "0.0.0.0" in text, text
 
 
@@ -429,39 +412,33 @@ def _listening_addresses(port: int) -> set[str]:
 @pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="reads listening sockets from /proc/net/tcp")
 @pytest.mark.parametrize("station", ["avatar", "input"])
 def test_a_station_serves_on_loopback_and_guards_every_state_changing_route(
-    tmp_path: Path, station: str
+    tmp_path: Path,
+    station: Literal["avatar", "input"],
+    station_config: StationConfig,
+    daemon_process: DaemonLauncher,
+    free_port: Callable[[], int],
+    wait_for_http: Callable[..., Any],
 ) -> None:
     token = secrets.token_urlsafe(16)
-    port = int(free_loopback_endpoint().rsplit(":", 1)[1])
-    config = _station_config(tmp_path, station, f'port = {port}\ntoken = "{token}"')
-    proc = _run_station(station, config)
+    port = free_port()
+    proc = daemon_process.station(
+        station, station_config(station, tmp_path, http={"port": port, "token": token})
+    )
     base = f"http://127.0.0.1:{port}"
-    try:
-        assert poll(lambda: proc.poll() is not None or _health_ok(base), 90.0)
-        assert proc.poll() is None, config.with_suffix(".log").read_text()
-        assert _listening_addresses(port) == {"127.0.0.1"}  # the default host: loopback only
-        with urllib.request.urlopen(f"{base}/openapi.json", timeout=10) as resp:
-            spec = json.loads(resp.read())
-        changing = {
-            (method, path)
-            for path, ops in spec["paths"].items()
-            for method in ops
-            if method in ("post", "put", "patch", "delete")
-        }
-        assert GUARDED[station] <= changing
-        for method, path in sorted(changing):
-            url = base + path.replace("{job_id}", keys.new_job_id())
-            assert _request(method.upper(), url, None) == 401, (method, path)
-            assert _request(method.upper(), url, "not-" + token) == 403, (method, path)
-            assert _request(method.upper(), url, token) not in (401, 403), (method, path)  # 404 or 422
-    finally:
-        proc.terminate()
-        proc.wait(timeout=30)
-    assert proc.returncode == 0
-
-
-def _health_ok(base: str) -> bool:
-    try:
-        return _request("GET", f"{base}/health", None) == 200
-    except OSError:
-        return False
+    wait_for_http(f"{base}/health", 90.0, proc)
+    assert _listening_addresses(port) == {"127.0.0.1"}  # the default host: loopback only
+    with urllib.request.urlopen(f"{base}/openapi.json", timeout=10) as resp:
+        spec = json.loads(resp.read())
+    changing = {
+        (method, path)
+        for path, ops in spec["paths"].items()
+        for method in ops
+        if method in ("post", "put", "patch", "delete")
+    }
+    assert GUARDED[station] <= changing
+    for method, path in sorted(changing):
+        url = base + path.replace("{job_id}", keys.new_job_id())
+        assert _request(method.upper(), url, None) == 401, (method, path)
+        assert _request(method.upper(), url, "not-" + token) == 403, (method, path)
+        assert _request(method.upper(), url, token) not in (401, 403), (method, path)  # 404 or 422
+    assert proc.stop(timeout=30) == 0, proc.tail()

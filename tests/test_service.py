@@ -5,7 +5,6 @@ from __future__ import annotations
 import statistics
 import time
 import uuid
-from collections.abc import Iterator
 from pathlib import Path
 
 import msgpack
@@ -82,14 +81,6 @@ def codec_json(path: Path | None) -> dict:  # type: ignore[type-arg]
 
     assert path is not None
     return json.loads(path.read_text())
-
-
-@pytest.fixture(scope="module")
-def lan_stack() -> Iterator[Stack]:
-    stack = Stack(RunOptions("lan", workers=0, quiet=True))
-    with stack:
-        yield stack
-    stack.cleanup()
 
 
 def _valid_request() -> JobRequest:

@@ -64,7 +64,7 @@ from typing import Any
 import pytest
 
 from common import keys
-from input_station.scenario import http_json
+from input_station.scenario import http_json, log_tail, stop_process
 from netem.scenario import load_scenario
 from tests.test_deploy import DelayProxy
 
@@ -216,11 +216,7 @@ class TwoHosts:
         return proc
 
     def log_tail(self, key: str, lines: int = 25) -> str:
-        try:
-            text = (self.workdir / f"{key}.log").read_text(errors="replace").splitlines()
-        except OSError:
-            return "(no log)"
-        return "\n".join(text[-lines:])
+        return log_tail(self.workdir / f"{key}.log", lines)
 
     def log_tails(self) -> str:
         return "\n".join(f"----- {key}.log\n{self.log_tail(key)}" for key in self.procs)
@@ -247,15 +243,7 @@ class TwoHosts:
         )
 
     def stop(self, key: str, timeout: float = 30.0) -> int:
-        proc = self.procs[key]
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(10)
-        return proc.returncode
+        return stop_process(self.procs[key], timeout)
 
     # ------------------------------------------------------------------ inside a namespace
     def http(self, site: str, method: str, path: str, body: Any = None, token: str = "") -> Any:
