@@ -97,3 +97,29 @@ def test_closed_store_refuses_use(tmp_path: Path) -> None:
     store.close()
     with pytest.raises(StoreError, match="closed"):
         store.add_job("a", None, {})
+
+
+@pytest.mark.parametrize("which", ["avatar", "input"])
+def test_a_store_waits_for_another_writer_instead_of_failing(tmp_path: Path, which: str) -> None:
+    """Both stores open SQLite alike (``common.sqlite.open_sqlite``): WAL, and a busy timeout, so a write
+    made while another connection holds the write lock waits for it instead of failing at once."""
+    from input_station.store import InputStore
+
+    path = tmp_path / f"{which}.sqlite"
+    store = JobStore(path) if which == "avatar" else InputStore(path)
+    other = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
+    try:
+        other.execute("BEGIN IMMEDIATE")  # the write lock, held for a moment
+        release = threading.Timer(0.3, lambda: other.execute("COMMIT"))
+        release.start()
+        if isinstance(store, JobStore):
+            store.add_job("a", b"req", {})
+            assert store.request("a") == b"req"
+        else:
+            store.add("0b9a3c2e-7d4f-4a51-9c3e-2f6b8d1e4a70", b"req", {}, 0.0)
+            assert store.request("0b9a3c2e-7d4f-4a51-9c3e-2f6b8d1e4a70") == b"req"
+        release.join()
+        assert other.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    finally:
+        other.close()
+        store.close()
