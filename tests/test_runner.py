@@ -111,7 +111,11 @@ def test_a_thread_that_ends_or_dies_while_the_daemon_runs_is_a_failure() -> None
 def test_join_names_the_threads_that_do_not_stop() -> None:
     stop, release = threading.Event(), threading.Event()
     sup = Supervisor(stop, owner="test")
-    sup.spawn("stubborn", lambda: release.wait(30.0) and None)
+
+    def stubborn() -> None:
+        release.wait(30.0)
+
+    sup.spawn("stubborn", stubborn)
     stop.set()
     assert sup.join(0.2) == ["stubborn"]
     release.set()
@@ -145,8 +149,11 @@ def test_timers_run_each_duty_on_its_interval_first_at_once_or_after_one_interva
 
 
 def test_a_duty_that_raises_ends_the_timer_run() -> None:
+    def broken() -> None:
+        raise ZeroDivisionError("a duty failed")
+
     timers = Timers()
-    timers.every(0.0, lambda: 1 / 0)  # type: ignore[func-returns-value]
+    timers.every(0.0, broken)
     with pytest.raises(ZeroDivisionError):
         timers.run(threading.Event(), tick=0.0)
     with pytest.raises(ValueError, match="interval"):
@@ -191,7 +198,9 @@ def test_decode_sample_refuses_each_way_a_sample_can_be_wrong() -> None:
     assert (other_kind.job_id, other_kind.reason) == (None, "bad_key")
     garbage = refused(keys.job_cancel(JOB), b"\xc1 not msgpack", JobCancel)
     assert garbage.job_id == JOB and garbage.reason == codec.Reason.MALFORMED.value
-    wrong_type = refused(keys.job_cancel(JOB), codec.encode(Heartbeat(sender="input", seq=1, expected_delay=0.0)), JobCancel)
+    wrong_type = refused(
+        keys.job_cancel(JOB), codec.encode(Heartbeat(sender="input", seq=1, expected_delay=0.0)), JobCancel
+    )
     assert wrong_type.reason == codec.Reason.UNEXPECTED_TYPE.value
     other = keys.new_job_id()
     mismatch = refused(keys.job_cancel(other), cancel, JobCancel)
