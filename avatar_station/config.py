@@ -41,9 +41,8 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from common.service import HttpSettings
+from common.vocabulary import DEFAULT_SCENE, SceneName, WorldName
 from common.zenoh_config import AVATAR_ENDPOINT, ZenohSettings
-
-LearningWorld = Literal["perceived", "randomized", "true"]
 
 
 def _default_zenoh() -> ZenohSettings:
@@ -94,7 +93,7 @@ class WorldSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    scene: Literal["floating", "arm"] = "floating"
+    scene: SceneName = DEFAULT_SCENE
     shift: tuple[float, float] = (0.0, 0.0)
     """Metres the job's object moves (x, y) between the demonstration and the job's arrival."""
     shift_yaw: Annotated[float, Field(ge=-3.2, le=3.2)] = 0.0
@@ -119,7 +118,7 @@ class PipelineSettings(BaseModel):
 
     max_attempts: Annotated[int, Field(ge=1, le=20)] = 3
     """Upper limit on deployments per job (a job may ask for fewer)."""
-    replan_world: LearningWorld = "true"
+    replan_world: WorldName = "true"
     replan_goal_learning: bool = True
     replan_max_updates: Annotated[int, Field(ge=1, le=1000)] = 100
     world_interval: Annotated[float, Field(gt=0.0, le=3600.0)] = 5.0

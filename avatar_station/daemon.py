@@ -33,7 +33,7 @@ from avatar_station.metrics import render_metrics
 from avatar_station.pipeline import Pipeline
 from avatar_station.render import JobRenderer
 from avatar_station.robot import RobotInterface, SimulatedRobot
-from avatar_station.store import TERMINAL_STATES, JobRecord, JobStore
+from avatar_station.store import JobRecord, JobStore
 from common import keys
 from common.custody import Outbox
 from common.messages import JobAck, JobCancel, JobResult, JobState, JobStatus, ResultAck, WorldState
@@ -176,7 +176,7 @@ class AvatarDaemon(Station):
                 "request_bytes": item.size,
                 "timings": {"received_at": self.clock()},
             },
-            state="rejected",
+            state=JobState.REJECTED,
         )
         self._publish(keys.job_ack(rec.job_id), JobAck(job_id=rec.job_id))
         self.publish_job(rec)
@@ -214,7 +214,7 @@ class AvatarDaemon(Station):
                 error=_clip(s.get("error")),
             ),
         )
-        if rec.state in TERMINAL_STATES:
+        if rec.state.final:
             self._publish(keys.job_result(rec.job_id), self._result(rec))
             with self._lock:
                 if rec.job_id not in self.results and not rec.result_acked:
@@ -225,7 +225,7 @@ class AvatarDaemon(Station):
         return JobResult(
             job_id=rec.job_id,
             seq=rec.seq,
-            state=rec.state,  # type: ignore[arg-type]
+            state=rec.state,
             success=bool(s.get("success", False)),
             lifted=bool(s.get("lifted", False)),
             fingers=s.get("fingers"),
@@ -237,13 +237,13 @@ class AvatarDaemon(Station):
     # ------------------------------------------------------------------ control (API)
     def cancel(self, job_id: str, reason: str) -> JobRecord | None:
         rec = self.store.get(job_id)
-        if rec is None or rec.state in TERMINAL_STATES:
+        if rec is None or rec.state.final:
             return rec
         assert self.pipeline is not None
         if self.pipeline.running == job_id:
             self.pipeline.cancel_running(reason)
             return self.store.get(job_id)
-        rec = self.store.update(job_id, state="cancelled", error=reason)
+        rec = self.store.update(job_id, state=JobState.CANCELLED, error=reason)
         self.publish_job(rec)
         return rec
 

@@ -41,8 +41,9 @@ from common import dmp
 from common.cost import CostTerms, rollout_cost
 from common.operator import scripted_demo, split_demo
 from common.render import Camera, render_frames, save_png
-from common.scene import FINGERS, OBJECT_KINDS, SCENE_KINDS, Scene, build_scene, resolve_object
+from common.scene import FINGERS, Scene, build_scene, resolve_object
 from common.sim import Episode, GraspResult, GraspSimulator, GraspTiming, build_episode, evaluate
+from common.vocabulary import OBJECT_KINDS, SCENE_KINDS
 
 log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
@@ -196,7 +197,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 # ---------------------------------------------------------------------------------------------- helpers
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m avatar_station.demo", description=__doc__.splitlines()[0])
-    p.add_argument("--object", default="box", choices=OBJECT_KINDS, help="the object to grasp (default box)")
+    p.add_argument(
+        "--object", default="box", choices=OBJECT_KINDS.names(), help="the object to grasp (default box)"
+    )
     p.add_argument(
         "--shift",
         nargs=2,
@@ -211,7 +214,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--scene",
         default="floating",
-        choices=SCENE_KINDS,
+        choices=SCENE_KINDS.names(),
         help="the floating hand (default) or the hand on the 7-DoF arm",
     )
     p.add_argument("--render", metavar="FILE.png", help="save a picture of the final grasp")

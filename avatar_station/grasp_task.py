@@ -30,7 +30,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -42,22 +42,22 @@ from avatar_station.learning import (
     LearningLoop,
     LoopResult,
     LoopSettings,
-    Pi2Settings,
-    PibbSettings,
     Policy,
     TaskResult,
     UpdateReport,
+    learner,
 )
-from avatar_station.learning.loop import Algorithm, LearnerSettings
+from avatar_station.learning.loop import LearnerSettings
 from avatar_station.safety import SafetyLimits
 from common.cost import CostTerms, CostWeights, rollout_cost
 from common.dmp import Dmp
 from common.scene import OBJECTS, resolve_object
 from common.sim import GraspResult, GraspTiming
+from common.vocabulary import DEFAULT_LEARNER, LEARNERS, WORLDS
 
 Array = NDArray[np.float64]
-World = Literal["perceived", "randomized", "true"]
-WORLDS: tuple[str, ...] = ("perceived", "randomized", "true")
+World = str
+"""A learning world's name (``common.vocabulary.WORLDS``)."""
 TILT_BOUND = 0.15  # rad: roll and pitch of the learned goal stay this close to the decoded top grasp
 MIN_XY_BOUND = 0.02  # m: the learned goal may always move this far in x and y
 MIN_YAW_BOUND = 0.15  # rad: … and turn this far in yaw
@@ -91,7 +91,7 @@ class LearningWorld:
 
     def __post_init__(self) -> None:
         if self.kind not in WORLDS:
-            raise ValueError(f"learning world must be one of {WORLDS}, got {self.kind!r}")
+            raise ValueError(f"learning world must be one of {WORLDS.names()}, got {self.kind!r}")
         object.__setattr__(self, "perceived", _pose("perceived pose", self.perceived))
         if self.true is not None:
             object.__setattr__(self, "true", _pose("true pose", self.true))
@@ -288,7 +288,7 @@ class GraspLearning:
       perceived pose (which is centred in the uncertainty); with 1.5 cm the DMP alone passes the check.
     """
 
-    algorithm: Algorithm = "pi2"
+    algorithm: str = DEFAULT_LEARNER
     world: World = "randomized"
     max_updates: int = 100
     n_rollouts: int = 7
@@ -310,7 +310,7 @@ class GraspLearning:
 
     def __post_init__(self) -> None:
         if self.world not in WORLDS:
-            raise ValueError(f"world must be one of {WORLDS}, got {self.world!r}")
+            raise ValueError(f"world must be one of {WORLDS.names()}, got {self.world!r}")
         for name in (
             "goal_std",
             "goal_z_std",
@@ -336,12 +336,10 @@ class GraspLearning:
         self.loop_settings()  # validates the rest (algorithm, counts, eNAC without goal learning)
 
     def loop_settings(self) -> LoopSettings:
-        """The learning loop's settings for these choices."""
-        learner = self.learner
-        if learner is None and self.algorithm == "pi2":
-            learner = Pi2Settings(h=self.h)
-        elif learner is None and self.algorithm == "pibb":
-            learner = PibbSettings(h=self.h)
+        """The learning loop's settings for these choices (``h`` goes to the learners that have one)."""
+        settings = self.learner
+        if settings is None and self.algorithm in LEARNERS:
+            settings = learner(self.algorithm).make_settings(h=self.h)
         p, a = self.shape_std, self.shape_angle_std
         exploration = ExplorationSettings(
             shape_std=(p, p, p, a, a, a),
@@ -351,7 +349,7 @@ class GraspLearning:
         )
         return LoopSettings(
             algorithm=self.algorithm,
-            learner=learner,
+            learner=settings,
             exploration=exploration,
             control_cost=self.control_cost,
             n_rollouts=self.n_rollouts,

@@ -35,11 +35,12 @@ from avatar_station.grasp_task import GraspLearning, GraspPlan, GraspSetup, Perc
 from avatar_station.learning import LearningLoop, UpdateReport
 from avatar_station.robot import RobotInterface
 from avatar_station.safety import check_deployment
-from avatar_station.store import TERMINAL_STATES, JobRecord, JobStore
+from avatar_station.store import JobRecord, JobStore
 from common import codec
 from common.dmp import Dmp
 from common.messages import JobRequest, TaskSettings
 from common.sim import LIFT_SUCCESS
+from common.vocabulary import LEARNERS, JobState
 
 log = logging.getLogger(__name__)
 
@@ -54,13 +55,14 @@ class _Stop(Exception):
 
 
 def learning_for(task: TaskSettings, *, world: str, learn_goal: bool, max_updates: int) -> GraspLearning:
-    """The grasp learner's settings for a job's task settings (eNAC explores actions, not the goal)."""
+    """The grasp learner's settings for a job's task settings (goal learning only with a learner that can
+    learn the goal: eNAC explores actions, not the goal)."""
     return GraspLearning(
         algorithm=task.learner,
-        world=world,  # type: ignore[arg-type]
+        world=world,
         max_updates=max_updates,
         n_rollouts=task.rollouts_per_update,
-        learn_goal=learn_goal and task.learner != "enac",
+        learn_goal=learn_goal and LEARNERS[task.learner].learns_goal,
         goal_std=task.exploration_goal,
         shape_std=task.exploration_position,
         shape_angle_std=task.exploration_orientation,
@@ -142,7 +144,7 @@ class Pipeline:
     # ------------------------------------------------------------------ one job
     def run(self, job_id: str) -> None:
         rec = self.store.get(job_id)
-        if rec is None or rec.state in TERMINAL_STATES:
+        if rec is None or rec.state.final:
             return
         with self._lock:
             self.running, self._stop = job_id, None
@@ -151,12 +153,12 @@ class Pipeline:
             self._run(rec)
         except _Stop as stop:
             if not stop.requeue:
-                self._change(job_id, state="cancelled", error=stop.reason)
+                self._change(job_id, state=JobState.CANCELLED, error=stop.reason)
             else:
                 log.info("job %s interrupted (%s); it resumes at the next start", job_id, stop.reason)
         except Exception as exc:
             log.error("job %s failed with an internal error:\n%s", job_id, traceback.format_exc())
-            self._change(job_id, state="failed", error=f"internal error: {type(exc).__name__}: {exc}")
+            self._change(job_id, state=JobState.FAILED, error=f"internal error: {type(exc).__name__}: {exc}")
         finally:
             with self._lock:
                 self.running, self._stop = None, None
@@ -165,7 +167,7 @@ class Pipeline:
         self,
         job_id: str,
         *,
-        state: str | None = None,
+        state: JobState | None = None,
         kind: str = "state",
         event: dict[str, Any] | None = None,
         **summary: Any,
@@ -216,7 +218,7 @@ class Pipeline:
                 attempts.append(record)
                 self._finish(
                     job_id,
-                    "failed",
+                    JobState.FAILED,
                     attempts,
                     timings,
                     error=f"no successful grasp in simulation within {plan.updates} updates "
@@ -229,13 +231,15 @@ class Pipeline:
                 attempts.append(record)
                 self._finish(
                     job_id,
-                    "failed",
+                    JobState.FAILED,
                     attempts,
                     timings,
                     error=f"the safety envelope rejected the trajectory: {report.reason}",
                 )
                 return
-            rec = self._change(job_id, state="deploying", attempts=[*attempts, record], timings=timings)
+            rec = self._change(
+                job_id, state=JobState.DEPLOYING, attempts=[*attempts, record], timings=timings
+            )
             outcome = self.robot.execute(plan.trajectory, plan.dmp.dt, timing, request.object_kind)
             with self._lock:
                 self._stats["deployments_total"] += 1
@@ -251,7 +255,7 @@ class Pipeline:
             if outcome.success:
                 self._finish(
                     job_id,
-                    "succeeded",
+                    JobState.SUCCEEDED,
                     attempts,
                     timings,
                     success=True,
@@ -277,7 +281,7 @@ class Pipeline:
             )
         self._finish(
             job_id,
-            "failed",
+            JobState.FAILED,
             attempts,
             self._timings(rec),
             error=f"the grasp failed on the robot in all {max_attempts} attempt(s)",
@@ -302,7 +306,7 @@ class Pipeline:
         now = self.clock()
         return self._change(
             rec.job_id,
-            state="planning",
+            state=JobState.PLANNING,
             perceived_pose=_floats(perceived),
             true_pose=None if true is None else _floats(true),
             hand_start=_floats(hand),
@@ -383,7 +387,7 @@ class Pipeline:
                 best = min(best, before["best_cost"])
             self._change(
                 job_id,
-                state="simulating" if report.update == 0 else "learning",
+                state=JobState.SIMULATING if report.update == 0 else JobState.LEARNING,
                 kind="update",
                 checkpoint={"attempt": attempt, "world": world, "loop": loop.state()},
                 event={
@@ -416,7 +420,7 @@ class Pipeline:
     def _finish(
         self,
         job_id: str,
-        state: str,
+        state: JobState,
         attempts: list[dict[str, Any]],
         timings: dict[str, float],
         **summary: Any,

@@ -31,10 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from common.sqlite import open_sqlite
-
-TERMINAL_STATES = frozenset({"succeeded", "failed", "rejected", "cancelled"})
-ACTIVE_STATES = frozenset({"received", "planning", "simulating", "learning", "deploying"})
-ALL_STATES = TERMINAL_STATES | ACTIVE_STATES
+from common.vocabulary import ACTIVE_STATES, FINAL_STATES, JobState
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
@@ -92,7 +89,7 @@ class JobRecord:
 
     job_id: str
     arrival: int
-    state: str
+    state: JobState
     seq: int
     received_at: float
     updated_at: float
@@ -101,7 +98,7 @@ class JobRecord:
 
     @property
     def terminal(self) -> bool:
-        return self.state in TERMINAL_STATES
+        return self.state.final
 
 
 @dataclass(frozen=True)
@@ -109,7 +106,7 @@ class Event:
     job_id: str
     seq: int
     t: float
-    state: str
+    state: JobState
     kind: str
     data: dict[str, Any]
 
@@ -153,10 +150,15 @@ class JobStore:
 
     # ------------------------------------------------------------------ jobs
     def add_job(
-        self, job_id: str, request: bytes | None, summary: Mapping[str, Any], *, state: str = "received"
+        self,
+        job_id: str,
+        request: bytes | None,
+        summary: Mapping[str, Any],
+        *,
+        state: JobState | str = JobState.RECEIVED,
     ) -> tuple[JobRecord, bool]:
         """Insert a new job; if the id is known, return the stored one. ``(record, created)``."""
-        _check_state(state)
+        state = _check_state(state)
         now = float(self._clock())
         with self._tx() as db:
             row = db.execute("SELECT * FROM jobs WHERE job_id = ?", (job_id,)).fetchone()
@@ -179,7 +181,7 @@ class JobStore:
         self,
         job_id: str,
         *,
-        state: str | None = None,
+        state: JobState | str | None = None,
         kind: str = "state",
         event: Mapping[str, Any] | None = None,
         checkpoint: Mapping[str, Any] | None = None,
@@ -189,7 +191,7 @@ class JobStore:
         number, append one event (``kind``, ``event`` or the changed fields) and, if given, replace its
         checkpoint. One transaction: a crash leaves either all of it or none."""
         if state is not None:
-            _check_state(state)
+            state = _check_state(state)
         now = float(self._clock())
         with self._tx() as db:
             row = db.execute("SELECT * FROM jobs WHERE job_id = ?", (job_id,)).fetchone()
@@ -229,7 +231,7 @@ class JobStore:
             row = self._db.execute("SELECT request FROM jobs WHERE job_id = ?", (job_id,)).fetchone()
         return None if row is None else row[0]
 
-    def jobs(self, *, state: str | None = None, limit: int = 1000) -> list[JobRecord]:
+    def jobs(self, *, state: JobState | str | None = None, limit: int = 1000) -> list[JobRecord]:
         """Jobs in arrival order (optionally in one state)."""
         with self._lock:
             if state is None:
@@ -251,11 +253,11 @@ class JobStore:
 
     def unacknowledged_results(self) -> list[JobRecord]:
         """Finished jobs whose result the input station has not acknowledged (to be re-sent)."""
-        marks = ",".join("?" * len(TERMINAL_STATES))
+        marks = ",".join("?" * len(FINAL_STATES))
         with self._lock:
             rows = self._db.execute(
                 f"SELECT * FROM jobs WHERE state IN ({marks}) AND result_acked = 0 ORDER BY arrival",
-                tuple(sorted(TERMINAL_STATES)),
+                tuple(sorted(FINAL_STATES)),
             ).fetchall()
         return [_record(r) for r in rows]
 
@@ -271,13 +273,13 @@ class JobStore:
                 "SELECT job_id, seq, t, state, kind, data FROM events WHERE job_id = ? ORDER BY id",
                 (job_id,),
             ).fetchall()
-        return [Event(r[0], r[1], r[2], r[3], r[4], json.loads(r[5])) for r in rows]
+        return [Event(r[0], r[1], r[2], JobState(r[3]), r[4], json.loads(r[5])) for r in rows]
 
     def counts(self) -> dict[str, int]:
         """Number of jobs per state (every state present, zeros included)."""
         with self._lock:
             rows = self._db.execute("SELECT state, COUNT(*) FROM jobs GROUP BY state").fetchall()
-        out = dict.fromkeys(sorted(ALL_STATES), 0)
+        out: dict[str, int] = dict.fromkeys((s.value for s in sorted(JobState)), 0)
         out.update({state: n for state, n in rows})
         return out
 
@@ -334,9 +336,12 @@ class JobStore:
         return [{"t": r[0], "job_id": r[1], "reason": r[2], "detail": r[3], "size": r[4]} for r in rows]
 
 
-def _check_state(state: str) -> None:
-    if state not in ALL_STATES:
-        raise StoreError(f"unknown job state {state!r} (known: {', '.join(sorted(ALL_STATES))})")
+def _check_state(state: JobState | str) -> JobState:
+    try:
+        return JobState(state)
+    except ValueError:
+        known = ", ".join(sorted(JobState))
+        raise StoreError(f"unknown job state {state!r} (known: {known})") from None
 
 
 def _record(row: tuple[Any, ...]) -> JobRecord:
@@ -344,7 +349,7 @@ def _record(row: tuple[Any, ...]) -> JobRecord:
     return JobRecord(
         job_id=job_id,
         arrival=arrival,
-        state=state,
+        state=JobState(state),
         seq=seq,
         received_at=received_at,
         updated_at=updated_at,

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from enum import StrEnum
 from typing import TYPE_CHECKING, Annotated, Any, Final, Literal
 
 import numpy as np
@@ -36,6 +35,14 @@ from pydantic import (
 from pydantic_core import PydanticCustomError
 
 from common import keys
+from common.vocabulary import (
+    DEFAULT_LEARNER,
+    FinalJobState,
+    JobState,
+    LearnerName,
+    ObjectKindName,
+    WorldName,
+)
 
 if TYPE_CHECKING:
     from common.dmp import Dmp
@@ -281,11 +288,6 @@ class GraspTiming(WireModel):
         return SimGraspTiming(**self.model_dump())
 
 
-Learner = Literal["pi2", "pibb", "power", "enac"]
-LearningWorld = Literal["perceived", "randomized", "true"]
-ObjectKind = Literal["box", "cylinder", "cube"]
-
-
 class TaskSettings(WireModel):
     """How the avatar may learn if the decoded DMP fails in simulation (ALGORITHMS.md, DESIGN §2.6).
 
@@ -299,37 +301,19 @@ class TaskSettings(WireModel):
     configured re-plan world (``true`` by default, the paper's stand-in for learning on the robot).
     """
 
-    learner: Learner = "pi2"
+    learner: LearnerName = DEFAULT_LEARNER
     max_updates: Annotated[int, Field(ge=0, le=1000)] = 100
     rollouts_per_update: Annotated[int, Field(ge=2, le=64)] = 7
     goal_learning: bool = True
     exploration_position: Annotated[float, Field(ge=0.0, le=0.5)] = 0.01
     exploration_orientation: Annotated[float, Field(ge=0.0, le=1.0)] = 0.01
     exploration_goal: Annotated[float, Field(ge=0.0, le=0.5)] = 0.04
-    learning_world: LearningWorld = "perceived"
+    learning_world: WorldName = "perceived"
     seed: Annotated[int, Field(ge=0, lt=2**63)] = 0
     max_attempts: Annotated[int, Field(ge=1, le=100)] = 3
     """Deployments the avatar may try before reporting failure."""
 
 
-class JobState(StrEnum):
-    RECEIVED = "received"
-    PLANNING = "planning"
-    SIMULATING = "simulating"
-    LEARNING = "learning"
-    DEPLOYING = "deploying"
-    SUCCEEDED = "succeeded"
-    FAILED = "failed"
-    REJECTED = "rejected"
-    CANCELLED = "cancelled"
-
-    @property
-    def final(self) -> bool:
-        return self in FINAL_STATES
-
-
-FINAL_STATES: Final = frozenset({JobState.SUCCEEDED, JobState.FAILED, JobState.REJECTED, JobState.CANCELLED})
-FinalState = Literal["succeeded", "failed", "rejected", "cancelled"]
 Fingers = Annotated[int, Field(ge=0, le=5)]
 
 
@@ -345,7 +329,7 @@ class JobRequest(WireMessage):
     job_id: JobId
     created_at: Stamp = Field(default_factory=_now)
     dmp: DmpSpec
-    object_kind: ObjectKind
+    object_kind: ObjectKindName
     object_pose: Pose
     """The object's pose in the operator's local model when the demonstration was recorded."""
     grasp: GraspTiming = Field(default_factory=GraspTiming)
@@ -404,7 +388,7 @@ class JobResult(WireMessage):
     type: Literal["JobResult"] = "JobResult"
     job_id: JobId
     seq: Seq
-    state: FinalState
+    state: FinalJobState
     sent_at: Stamp = Field(default_factory=_now)
     success: bool = False
     lifted: bool = False

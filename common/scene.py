@@ -64,14 +64,13 @@ from numpy.typing import ArrayLike, NDArray
 
 from common import arm as arm_module
 from common import frames
+from common.vocabulary import OBJECT_KINDS, SCENE_KINDS
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 TIMESTEP = 0.002
 FINGERS = ("thumb", "index", "middle", "ring", "little")
-OBJECT_KINDS = ("box", "cylinder", "cube")
-SCENE_KINDS = ("floating", "arm")
 HAND_BODY = "hand"
 MOCAP_BODY = "hand_target"
 TABLE_GEOM = "table"
@@ -104,7 +103,9 @@ _HAND_RGBA = (0.85, 0.75, 0.65, 1.0)
 
 @dataclass(frozen=True)
 class ObjectSpec:
-    """A task object: its shape (MuJoCo geom sizes), mass and colour, and its default place."""
+    """A task object: its kind (``common.vocabulary.OBJECT_KINDS``, which gives its primitive shape), its
+    size (MuJoCo geom sizes: half-extents of a box, radius and half-height of a cylinder), mass and colour,
+    and its default place."""
 
     name: str
     kind: str
@@ -113,10 +114,20 @@ class ObjectSpec:
     rgba: tuple[float, float, float, float]
     default_xy: tuple[float, float]
 
+    def __post_init__(self) -> None:
+        want = 2 if self.shape == "cylinder" else 3
+        if len(self.size) != want:
+            raise ValueError(f"object {self.name!r} ({self.shape}) needs {want} sizes, got {self.size!r}")
+
+    @property
+    def shape(self) -> str:
+        """Its primitive: ``"box"`` or ``"cylinder"`` (its kind's)."""
+        return OBJECT_KINDS[self.kind].shape
+
     @property
     def half_height(self) -> float:
         """Half its height when it stands upright on the table."""
-        return self.size[1] if self.kind == "cylinder" else self.size[2]
+        return self.size[1] if self.shape == "cylinder" else self.size[2]
 
     @property
     def rest_height(self) -> float:
@@ -151,7 +162,7 @@ def resolve_object(target: str) -> str:
     for spec in OBJECTS.values():
         if spec.kind == target:
             return spec.name
-    known = sorted({*OBJECTS, *OBJECT_KINDS})
+    known = sorted({*OBJECTS, *OBJECT_KINDS.names()})
     raise ValueError(f"unknown object {target!r}; expected one of {known}")
 
 
@@ -308,7 +319,7 @@ def build_scene(
     ``"floating"`` (the hand on a mocap body) or ``"arm"`` (the hand on the 7-DoF arm, :mod:`common.arm`).
     """
     if scene not in SCENE_KINDS:
-        raise ValueError(f"unknown scene {scene!r}; expected one of {list(SCENE_KINDS)}")
+        raise ValueError(f"unknown scene {scene!r}; expected one of {list(SCENE_KINDS.names())}")
     name = resolve_object(target)
     names = tuple(OBJECTS) if objects is None else tuple(dict.fromkeys(resolve_object(o) for o in objects))
     if name not in names:
@@ -390,8 +401,9 @@ def _add_table(spec: mujoco.MjSpec) -> None:
 def _add_object(spec: mujoco.MjSpec, obj: ObjectSpec, pose: Array) -> None:
     body = spec.worldbody.add_body(name=obj.name, pos=pose[:3], quat=frames.euler_to_quat(pose[3:6]))
     body.add_freejoint(name=f"{obj.name}_free")
-    gtype = mujoco.mjtGeom.mjGEOM_CYLINDER if obj.kind == "cylinder" else mujoco.mjtGeom.mjGEOM_BOX
-    size = [obj.size[0], obj.size[1], 0.0] if obj.kind == "cylinder" else list(obj.size)
+    cylinder = obj.shape == "cylinder"
+    gtype = mujoco.mjtGeom.mjGEOM_CYLINDER if cylinder else mujoco.mjtGeom.mjGEOM_BOX
+    size = [obj.size[0], obj.size[1], 0.0] if cylinder else list(obj.size)
     body.add_geom(
         name=f"{obj.name}_geom",
         type=gtype,

@@ -23,12 +23,11 @@ from pydantic import BaseModel, ConfigDict, Field
 from common.messages import TaskSettings
 from common.operator import Demonstration, scripted_demo
 from common.service import bearer_guard
+from common.vocabulary import ObjectKindName
 from input_station.demos import MAX_FILE_BYTES, DemoFormatError, from_arrays, parse_csv, parse_npz
 from input_station.display import create_router as create_display_router
 from input_station.local_model import LocalModel
 from input_station.store import InputJob, InputStore
-
-ObjectKind = Literal["box", "cylinder", "cube"]
 
 
 class InputControl(Protocol):
@@ -76,7 +75,7 @@ class DemonstrationUpload(BaseModel):
     """Exactly one of ``scripted``, ``samples`` or ``file``."""
 
     model_config = ConfigDict(extra="forbid")
-    object: ObjectKind = "box"
+    object: ObjectKindName = "box"
     object_pose: list[float] | None = Field(None, description="default: where the local model has it")
     scripted: Scripted | None = None
     samples: Samples | None = None
@@ -160,7 +159,7 @@ def create_app(control: InputControl, token: str = "", default_task: TaskSetting
     )
     async def post_demonstration(
         request: Request,
-        object: Annotated[ObjectKind | None, Query(description="for raw file bodies")] = None,
+        object: Annotated[ObjectKindName | None, Query(description="for raw file bodies")] = None,
         learner: Annotated[str | None, Query(description="for raw file bodies")] = None,
     ) -> SubmittedJob:
         ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()

@@ -74,6 +74,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from common import keys
 from common.operator import Demonstration
+from common.vocabulary import LEARNERS
 from common.zenoh_config import INPUT_ENDPOINT, ZenohSettings, open_session, wait_matching
 
 Array = NDArray[np.float64]
@@ -520,7 +521,7 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--rate", type=float, help="resample to this many poses per second (default: as given)")
     r.add_argument("--record", metavar="OBJECT", help="record the replay and submit it as a job for OBJECT")
     r.add_argument("--record-rate", type=float, help="recording rate in Hz (default: the station's)")
-    r.add_argument("--learner", choices=("pi2", "pibb", "power", "enac"), help="the job's learner")
+    r.add_argument("--learner", choices=LEARNERS.names(), help="the job's learner")
     r.add_argument("--speed", type=float, default=1.0, help="playback speed (1 = real time)")
     r.add_argument("--json", action="store_true", help="print the report as JSON")
     return p

@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
+from common.vocabulary import DEFAULT_LEARNER, DEFAULT_SCENE, LEARNERS, OBJECT_KINDS, SCENE_KINDS
 from common.zenoh_config import free_loopback_endpoint
 from netem.scenario import load_scenario, scenario_names
 
@@ -75,8 +76,8 @@ class RunOptions:
     object: str = "box"
     shift: tuple[float, float] = (0.0, 0.0)
     uncertainty: float = 0.0
-    scene: str = "floating"
-    learner: str = "pi2"
+    scene: str = DEFAULT_SCENE
+    learner: str = DEFAULT_LEARNER
     seed: int = 0
     workers: int = 2
     report: Path | None = None
@@ -379,7 +380,7 @@ class Stack:
         object_kind: str,
         *,
         seed: int = 0,
-        learner: str = "pi2",
+        learner: str = DEFAULT_LEARNER,
         object_pose: Sequence[float] | None = None,
         **task: Any,
     ) -> dict[str, Any]:
@@ -551,16 +552,16 @@ def _parser() -> argparse.ArgumentParser:
     sub.add_parser("list", help="the named delay scenarios")
     r = sub.add_parser("run", help="run one scenario end to end")
     r.add_argument("name")
-    r.add_argument("--object", choices=("box", "cylinder", "cube"), default="box")
+    r.add_argument("--object", choices=OBJECT_KINDS.names(), default="box")
     r.add_argument("--shift", nargs=2, type=float, metavar=("DX", "DY"), default=(0.0, 0.0))
     r.add_argument("--uncertainty", type=float, default=0.0, metavar="M")
     r.add_argument(
         "--scene",
-        choices=("floating", "arm"),
-        default="floating",
+        choices=SCENE_KINDS.names(),
+        default=DEFAULT_SCENE,
         help="the avatar's hand, alone or on an arm",
     )
-    r.add_argument("--learner", choices=("pi2", "pibb", "power", "enac"), default="pi2")
+    r.add_argument("--learner", choices=LEARNERS.names(), default=DEFAULT_LEARNER)
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--report", type=Path)
     r.add_argument("--workers", type=int, default=2, help="farm worker processes at the avatar")

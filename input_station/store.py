@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from common.sqlite import open_sqlite
+from common.vocabulary import CustodyState
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
@@ -64,11 +65,13 @@ class InputJob:
 
     @property
     def state(self) -> str:
+        """The avatar's state as last heard (``common.vocabulary.JobState``), or before any status arrived
+        whether the avatar has taken custody (``CustodyState``)."""
         if self.result is not None:
             return str(self.result["state"])
         if self.status is not None:
             return str(self.status["state"])
-        return "sent" if self.acked_at is None else "acknowledged"
+        return CustodyState.SENT if self.acked_at is None else CustodyState.ACKNOWLEDGED
 
 
 class InputStore:

@@ -40,16 +40,8 @@ from avatar_station.experiments.progress import ProgressBar
 from avatar_station.experiments.report import build_report
 from avatar_station.experiments.results import ResultsStore
 from avatar_station.experiments.runner import Runner, execute
-from avatar_station.experiments.sweeps import (
-    AXES,
-    FULL,
-    LEARNERS,
-    OBJECTS,
-    REDUCED,
-    SWEEPS,
-    SweepSize,
-    plan,
-)
+from avatar_station.experiments.sweeps import AXES, FULL, REDUCED, SWEEPS, SweepSize, plan
+from common.vocabulary import LEARNERS, OBJECT_KINDS, SCENE_KINDS
 
 log = logging.getLogger(__name__)
 MAKE_TARGETS = {
@@ -99,7 +91,7 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--scene",
-        choices=("arm", "floating"),
+        choices=SCENE_KINDS.names(),
         default="arm",
         help="the hand on the arm (default) or floating",
     )
@@ -107,9 +99,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--max-updates", type=int, help="update cap per run (reduced 30, full 100)")
     p.add_argument("--curve-updates", type=int, help="updates of each learning curve (reduced 25, full 100)")
     p.add_argument("--curve-seeds", type=int, help="seeds per learning curve (reduced 3, full 5)")
-    p.add_argument("--learners", type=_names(LEARNERS), help=f"comma-separated, of {','.join(LEARNERS)}")
+    learners, objects = LEARNERS.names(), OBJECT_KINDS.names()
+    p.add_argument("--learners", type=_names(learners), help=f"comma-separated, of {','.join(learners)}")
     p.add_argument(
-        "--objects", type=_names(OBJECTS), help=f"comma-separated, of {','.join(OBJECTS)} (shift sweep)"
+        "--objects",
+        type=_names(objects),
+        help=f"comma-separated, of {','.join(objects)} (shift sweep; default box,cylinder)",
     )
     p.add_argument("--axes", type=_names(AXES), help=f"comma-separated, of {','.join(AXES)} (shift sweep)")
     p.add_argument("--shifts", type=_floats, metavar="CM,...", help="x and y shifts in cm (shift sweep)")
@@ -176,7 +171,7 @@ def write_outputs(folder: Path, rows: list[dict[str, Any]], meta: dict[str, Any]
     delay = float(load_scenario(SCENARIO).link.delay)
     folder.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
-    for target in OBJECTS:
+    for target in OBJECT_KINDS.names():  # a figure for each object the results hold
         written.append(figures.shift_figure(rows, target, folder / f"shift_{target}.png"))  # type: ignore[arg-type]
     written.append(figures.uncertainty_figure(rows, folder / "uncertainty.png"))  # type: ignore[arg-type]
     written.append(figures.curve_figure(rows, folder / "curve.png"))  # type: ignore[arg-type]

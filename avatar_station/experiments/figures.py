@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -32,10 +32,9 @@ from matplotlib.lines import Line2D
 from matplotlib.ticker import FuncFormatter, MaxNLocator, NullFormatter
 
 from common.render import STRIP_MOMENTS
+from common.vocabulary import LEARNERS
 
 Row = dict[str, Any]
-LEARNER_NAMES = {"pi2": "PI²", "pibb": "PI^BB", "power": "PoWER", "enac": "eNAC"}
-LEARNER_COLORS = {"pi2": "#1f77b4", "pibb": "#2ca02c", "power": "#ff7f0e", "enac": "#9467bd"}
 AXIS_NAMES = {"x": "shift in x (cm)", "y": "shift in y (cm)", "yaw": "rotation about z (°)"}
 DPI = 100
 GRASP_DPI = 80  # grasp strips are photos: keep the committed PNGs small
@@ -46,9 +45,26 @@ def shift_value(row: Row) -> float:
     return round(math.degrees(row["shift"]), 1) if row["axis"] == "yaw" else round(100 * row["shift"], 1)
 
 
+def learner_label(name: str) -> str:
+    """How figures and reports write a learner (its registered label; the name if it is not registered)."""
+    entry = LEARNERS.get(name)
+    return name if entry is None else entry.label
+
+
+def learner_color(name: str) -> str:
+    """A learner's colour in figures (black if it is not registered)."""
+    entry = LEARNERS.get(name)
+    return "k" if entry is None else entry.color
+
+
+def learner_order(names: Iterable[str]) -> list[str]:
+    """``names`` in registration order (unregistered ones last, by name)."""
+    order = LEARNERS.names()
+    return sorted(set(names), key=lambda n: (order.index(n), "") if n in order else (len(order), n))
+
+
 def _learners(rows: Sequence[Row]) -> list[str]:
-    order = list(LEARNER_NAMES)
-    return sorted({r["learner"] for r in rows}, key=lambda name: order.index(name) if name in order else 99)
+    return learner_order(r["learner"] for r in rows)
 
 
 def _box_group(
@@ -123,13 +139,14 @@ def shift_figure(rows: Sequence[Row], target: str, path: Path) -> Path | None:
             if r["axis"] == axis:
                 groups[(shift_value(r), r["learner"])].append(r)
         xs = sorted({x for x, _ in groups})
-        _box_group(ax, groups, xs, learners, LEARNER_COLORS, cap)
+        colors = {n: learner_color(n) for n in learners}
+        _box_group(ax, groups, xs, learners, colors, cap)
         ax.set_xlabel(AXIS_NAMES[axis])
         ax.set_ylabel("updates to success")
     scene = mine[0]["scene"]
     fig.suptitle(f"{target} moved during the delay ({scene} scene)", fontsize=11)
     fig.legend(
-        handles=_legend(learners, LEARNER_NAMES, LEARNER_COLORS, cap),
+        handles=_legend(learners, {n: learner_label(n) for n in learners}, colors, cap),
         loc="lower center",
         ncol=len(learners) + 2,
         fontsize=8,
@@ -179,13 +196,13 @@ def curve_figure(rows: Sequence[Row], path: Path) -> Path | None:
         n = min(len(c) for c in curves)
         a = np.array([c[:n] for c in curves])
         x = np.arange(n)
-        color = LEARNER_COLORS.get(learner, "k")
+        color = learner_color(learner)
         ax.plot(
             x,
             np.median(a, axis=0),
             color=color,
             lw=2,
-            label=f"{LEARNER_NAMES.get(learner, learner)} (median of {len(a)})",
+            label=f"{learner_label(learner)} (median of {len(a)})",
         )
         ax.fill_between(x, a.min(axis=0), a.max(axis=0), color=color, alpha=0.18, lw=0)
     r0 = mine[0]

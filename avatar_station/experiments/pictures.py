@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from avatar_station.experiments.figures import LEARNER_NAMES, grasp_figure
+from avatar_station.experiments.figures import grasp_figure, learner_label
 from avatar_station.experiments.runner import Outcome, Runner
 from avatar_station.experiments.sweeps import RunSpec, SweepSize
 from common.render import grasp_strip
@@ -41,7 +41,7 @@ class GraspPictures:
 
     def wanted(self, spec: RunSpec, row: dict[str, Any]) -> bool:
         """Whether ``spec``'s run gets a picture (module docstring)."""
-        if spec.sweep == "curve" or spec.seed != 0 or spec.learner != self.size.learners[0]:
+        if spec.sweep == "curve" or spec.seed != 0 or spec.learner != self.size.learner_names[0]:
             return False
         if spec.sweep == "uncertainty" and spec.goal_std != max(self.size.goal_stds):
             return False
@@ -78,7 +78,7 @@ class GraspPictures:
         if outcome is not None:
             learned = problem.trajectory(outcome.policy)
             pixels, ok = grasp_strip(scene, learned, problem.dmp.dt, timing, true)
-            name = LEARNER_NAMES.get(spec.learner, spec.learner)
+            name = learner_label(spec.learner)
             rows.append(
                 (f"{name} after {outcome.updates_run} updates: {'grasped' if ok else 'failed'}", pixels)
             )

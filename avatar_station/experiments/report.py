@@ -20,7 +20,7 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from avatar_station.experiments.figures import LEARNER_NAMES, shift_value
+from avatar_station.experiments.figures import learner_label, learner_order, shift_value
 from avatar_station.experiments.sweeps import UNREACHABLE
 
 Row = dict[str, Any]
@@ -51,7 +51,7 @@ PAPER = {
 
 # ---------------------------------------------------------------------------------------------- helpers
 def _name(learner: str) -> str:
-    return LEARNER_NAMES.get(learner, learner)
+    return learner_label(learner)
 
 
 def _num(v: float) -> str:
@@ -127,8 +127,7 @@ def _kind(runs: Sequence[Row]) -> str:
 
 
 def _learners(rows: Iterable[Row]) -> list[str]:
-    order = list(LEARNER_NAMES)
-    return sorted({r["learner"] for r in rows}, key=lambda n: order.index(n) if n in order else 99)
+    return learner_order(r["learner"] for r in rows)
 
 
 def _errors(rows: Iterable[Row]) -> list[float]:

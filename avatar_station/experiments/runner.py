@@ -45,8 +45,9 @@ from avatar_station.learning import LearningLoop, Policy, TaskResult
 from avatar_station.learning.rollouts import control_costs
 from common import dmp
 from common.operator import scripted_demo, split_demo
-from common.scene import DEFAULT_HAND_POSE, OBJECTS
+from common.scene import DEFAULT_HAND_POSE, OBJECTS, resolve_object
 from common.sim import GraspTiming
+from common.vocabulary import LEARNERS
 
 log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
@@ -104,7 +105,7 @@ class KeepGoing:
 
 def demonstration(target: str) -> Demo:
     """The scripted operator's grasp of ``target`` at its default pose, encoded."""
-    pose = OBJECTS[target].default_pose.copy()
+    pose = OBJECTS[resolve_object(target)].default_pose.copy()
     reach, timing = split_demo(scripted_demo(target, pose))
     return Demo(dmp.fit(reach.times, reach.poses), timing, pose)
 
@@ -169,13 +170,13 @@ class Runner:
 
     @staticmethod
     def learning(spec: RunSpec) -> GraspLearning:
-        """The paper's loop (7 roll-outs + 2 reused, 100-update schedule) in the true world; eNAC learns
-        the shape only (it explores actions, not the goal)."""
+        """The paper's loop (7 roll-outs + 2 reused, 100-update schedule) in the true world, learning the
+        goal with every learner that can (eNAC explores actions, not the goal: it learns the shape only)."""
         return GraspLearning(
-            algorithm=spec.learner,  # type: ignore[arg-type]
+            algorithm=spec.learner,
             world="true",
             max_updates=SCHEDULE_UPDATES,
-            learn_goal=spec.learner != "enac",
+            learn_goal=LEARNERS[spec.learner].learns_goal,
             goal_std=spec.goal_std,
         )
 

@@ -27,12 +27,15 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
+from common.vocabulary import LEARNERS, OBJECT_KINDS
+
 SWEEPS: tuple[str, ...] = ("shift", "uncertainty", "curve")
-LEARNERS: tuple[str, ...] = ("pi2", "pibb", "power", "enac")
 OBJECTS: tuple[str, ...] = ("box", "cylinder")
+"""The object kinds the shift sweep runs by default (any registered kind may be asked for)."""
 AXES: tuple[str, ...] = ("x", "y", "yaw")
 SCHEDULE_UPDATES = 100  # the exploration decays over this many updates, whatever the cap
 DEFAULT_GOAL_STD = 0.04  # GraspLearning's default goal exploration (m)
+UNCERTAINTY_LEARNER = "pi2"  # the paper's uncertainty experiment: PI² with shape and goal learning
 CURVE_CONDITION = ("cylinder", "y", 0.40)  # the curve's object and shift: the DMP alone knocks it over
 UNCERTAINTY_TARGET = "box"
 UNREACHABLE = 0.04
@@ -65,7 +68,8 @@ class SweepSize:
     goal_stds: tuple[float, ...]
     curve_updates: int
     curve_seeds: int
-    learners: tuple[str, ...] = LEARNERS
+    learners: tuple[str, ...] | None = None
+    """``None``: every learner registered (``common.vocabulary.LEARNERS``) when the runs are planned."""
     objects: tuple[str, ...] = OBJECTS
     skip_unreachable: bool = True
 
@@ -76,17 +80,20 @@ class SweepSize:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
         if self.cap > SCHEDULE_UPDATES or self.curve_updates > SCHEDULE_UPDATES:
             raise ValueError(f"the update cap is at most {SCHEDULE_UPDATES} (the exploration schedule)")
-        for learner in self.learners:
-            if learner not in LEARNERS:
-                raise ValueError(f"unknown learner {learner!r} (known: {', '.join(LEARNERS)})")
+        for learner in self.learners or ():
+            LEARNERS.check(learner)
         for target in self.objects:
-            if target not in OBJECTS:
-                raise ValueError(f"unknown object {target!r} (known: {', '.join(OBJECTS)})")
+            OBJECT_KINDS.check(target)
         for axis in self.shifts:
             if axis not in AXES:
                 raise ValueError(f"unknown axis {axis!r} (known: {', '.join(AXES)})")
         if any(e < 0 for e in self.errors) or any(g <= 0 for g in self.goal_stds):
             raise ValueError("perception errors must be >= 0 and goal exploration levels > 0")
+
+    @property
+    def learner_names(self) -> tuple[str, ...]:
+        """The learners the sweeps run, in registration order when not chosen."""
+        return LEARNERS.names() if self.learners is None else self.learners
 
     def with_overrides(self, **changes: object) -> SweepSize:
         """This size with some fields replaced (``None`` values are ignored)."""
@@ -198,7 +205,7 @@ def shift_runs(size: SweepSize, scene: str) -> list[RunSpec]:
         for target in size.objects
         for axis, shifts in size.shifts.items()
         for shift in shifts
-        for learner in size.learners
+        for learner in size.learner_names
         for seed in seed_list(size.seeds)
     ]
 
@@ -213,7 +220,7 @@ def uncertainty_runs(size: SweepSize, scene: str) -> list[RunSpec]:
             UNCERTAINTY_TARGET,
             "-",
             0.0,
-            "pi2",
+            UNCERTAINTY_LEARNER,
             seed,
             size.cap,
             error=error,
@@ -231,7 +238,7 @@ def curve_runs(size: SweepSize, scene: str) -> list[RunSpec]:
     target, axis, shift = CURVE_CONDITION
     return [
         RunSpec("curve", scene, target, axis, shift, learner, seed, size.curve_updates, fixed_updates=True)
-        for learner in size.learners
+        for learner in size.learner_names
         for seed in seed_list(size.curve_seeds)
     ]
 

@@ -23,8 +23,9 @@ Notation (fixed for the whole package; ``ALGORITHMS.md`` has the equations and r
 
 Modules: :mod:`.policy` (policy and its basis), :mod:`.rollouts` (roll-outs, costs, input checks),
 :mod:`.exploration` (units, decay, sampling), :mod:`.pi2`, :mod:`.pibb`, :mod:`.power`, :mod:`.enac`
-(the pure updates), :mod:`.task` (what the loop calls), :mod:`.loop` (the learning loop and its
-resumable state), :mod:`.viapoint` (a cheap analytic task).
+(the pure updates; each is registered in ``common.vocabulary.LEARNERS``, which says how it explores and
+what it can learn), :mod:`.task` (what the loop calls), :mod:`.loop` (the learning loop, its resumable
+state, and the registry's learners resolved to their modules), :mod:`.viapoint` (a cheap analytic task).
 """
 
 from avatar_station.learning.enac import EnacSettings, enac_gradient, enac_update
@@ -37,11 +38,12 @@ from avatar_station.learning.exploration import (
     weight_std,
 )
 from avatar_station.learning.loop import (
-    ALGORITHMS,
+    LearnerImplementation,
     LearningLoop,
     LoopResult,
     LoopSettings,
     UpdateReport,
+    learner,
     learner_update,
 )
 from avatar_station.learning.pi2 import Pi2Settings, pi2_update
@@ -57,11 +59,11 @@ from avatar_station.learning.rollouts import Costs, RollOuts, cost_weights, tota
 from avatar_station.learning.task import GoalBounds, Task, TaskResult
 
 __all__ = [
-    "ALGORITHMS",
     "Costs",
     "EnacSettings",
     "ExplorationSettings",
     "GoalBounds",
+    "LearnerImplementation",
     "LearningLoop",
     "LoopResult",
     "LoopSettings",
@@ -78,6 +80,7 @@ __all__ = [
     "decay",
     "enac_gradient",
     "enac_update",
+    "learner",
     "learner_update",
     "peak_deviation_std",
     "pi2_update",

@@ -13,8 +13,9 @@ import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from avatar_station.learning.loop import ALGORITHMS, LearningLoop, LoopSettings
+from avatar_station.learning.loop import LearningLoop, LoopSettings
 from avatar_station.learning.viapoint import standard_problem
+from common.vocabulary import LEARNERS
 
 
 @dataclass(frozen=True)
@@ -26,14 +27,16 @@ class BenchmarkRow:
 
 
 def run_viapoint_benchmark(
-    algorithms: Sequence[str] = ALGORITHMS, seeds: Sequence[int] = range(10), updates: int = 30
+    algorithms: Sequence[str] | None = None, seeds: Sequence[int] = range(10), updates: int = 30
 ) -> list[BenchmarkRow]:
-    """One row per learner and seed (default settings, 5 cm via-point offset)."""
+    """One row per learner (default: every registered one) and seed (default settings, 5 cm via-point
+    offset)."""
+    algorithms = LEARNERS.names() if algorithms is None else algorithms
     dmp, task = standard_problem()
     never = dataclasses.replace(task, tolerance=1e-12)
     rows = []
     for algorithm in algorithms:
-        settings = LoopSettings(algorithm=algorithm)  # type: ignore[arg-type]
+        settings = LoopSettings(algorithm=algorithm)
         for seed in seeds:
             h = LearningLoop(dmp, never, settings, seed=seed).run(max_steps=updates + 1).history
             solved = LearningLoop(dmp, task, settings, seed=seed).run()
@@ -56,7 +59,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     rows = run_viapoint_benchmark(seeds=range(args.seeds), updates=args.updates)
     header = f"cost/initial after {args.updates}"
     print(f"{'learner':8s} {header:28s} updates to 5 mm (median, failures)")
-    for algorithm in ALGORITHMS:
+    for algorithm in LEARNERS.names():
         mine = [r for r in rows if r.algorithm == algorithm]
         ratios = [r.cost_ratio for r in mine]
         solved = [r.updates_to_success for r in mine if r.updates_to_success is not None]

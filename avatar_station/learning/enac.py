@@ -105,3 +105,8 @@ def enac_update(
         return policy
     w = np.where(explored[:, None], w, 0.0)
     return Policy(policy.weights + (settings.step / peak) * w, policy.goal)
+
+
+# The learner contract (``common.vocabulary``: adding a learner).
+SETTINGS = EnacSettings
+UPDATE = enac_update

@@ -18,18 +18,19 @@ the policy, the kept roll-outs with their costs, the update index and the histor
 from __future__ import annotations
 
 import dataclasses
+import functools
+import importlib
 import json
 import logging
 import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from avatar_station.learning.enac import EnacSettings, enac_update
 from avatar_station.learning.exploration import (
     ExplorationSettings,
     decay,
@@ -37,47 +38,66 @@ from avatar_station.learning.exploration import (
     sample_parameters,
     weight_std,
 )
-from avatar_station.learning.pi2 import Pi2Settings, pi2_update
-from avatar_station.learning.pibb import PibbSettings, pibb_update
 from avatar_station.learning.policy import Policy, PolicyBasis
-from avatar_station.learning.power import PowerSettings, power_update
 from avatar_station.learning.rollouts import Costs, RollOuts, control_costs, total_costs
 from avatar_station.learning.task import GoalBounds, Task, check_result
 from common.dmp import N_DIMS, Dmp
+from common.vocabulary import DEFAULT_LEARNER, LEARNERS, Exploration, Learner
 
 logger = logging.getLogger(__name__)
 
 Array = NDArray[np.float64]
-Algorithm = Literal["pi2", "pibb", "power", "enac"]
-LearnerSettings = Pi2Settings | PibbSettings | PowerSettings | EnacSettings
-ALGORITHMS: tuple[str, ...] = ("pi2", "pibb", "power", "enac")
+LearnerSettings = Any
+"""A learner's settings: an instance of its module's ``SETTINGS`` dataclass."""
+Update = Callable[[Policy, RollOuts, Costs, PolicyBasis, Any], Policy]
 STATE_FORMAT = "mmt.learning.loop/1"
-_SETTINGS_TYPES: dict[str, type] = {
-    "pi2": Pi2Settings,
-    "pibb": PibbSettings,
-    "power": PowerSettings,
-    "enac": EnacSettings,
-}
+
+
+@dataclass(frozen=True)
+class LearnerImplementation:
+    """A registered learner (``common.vocabulary.LEARNERS``) with its module's ``SETTINGS`` and ``UPDATE``."""
+
+    entry: Learner
+    settings: type
+    update: Update
+
+    def make_settings(self, **shared: Any) -> LearnerSettings:
+        """Its settings with the defaults, except the ``shared`` knobs its settings have a field for (e.g.
+        the temperature ``h`` of the learners that weight roll-outs by exponentiated cost)."""
+        names = {f.name for f in dataclasses.fields(self.settings)}
+        return self.settings(**{k: v for k, v in shared.items() if k in names})
+
+
+def learner(name: str) -> LearnerImplementation:
+    """The learner registered as ``name``, its module imported (``UnknownName`` if there is none)."""
+    return _implementation(LEARNERS[name])
+
+
+@functools.cache
+def _implementation(entry: Learner) -> LearnerImplementation:
+    module = importlib.import_module(entry.module)
+    settings, update = getattr(module, "SETTINGS", None), getattr(module, "UPDATE", None)
+    if not (isinstance(settings, type) and dataclasses.is_dataclass(settings) and callable(update)):
+        raise TypeError(
+            f"learner {entry.name!r}: module {entry.module} must define SETTINGS (its settings dataclass) "
+            "and UPDATE (its update function)"
+        )
+    return LearnerImplementation(entry, settings, update)
 
 
 def learner_update(
-    algorithm: str,
+    name: str,
     policy: Policy,
     rollouts: RollOuts,
     costs: Costs,
     basis: PolicyBasis,
     settings: LearnerSettings,
 ) -> Policy:
-    """Dispatch one update to the named learner (``ALGORITHMS``)."""
-    if algorithm == "pi2" and isinstance(settings, Pi2Settings):
-        return pi2_update(policy, rollouts, costs, basis, settings)
-    if algorithm == "pibb" and isinstance(settings, PibbSettings):
-        return pibb_update(policy, rollouts, costs, basis, settings)
-    if algorithm == "power" and isinstance(settings, PowerSettings):
-        return power_update(policy, rollouts, costs, basis, settings)
-    if algorithm == "enac" and isinstance(settings, EnacSettings):
-        return enac_update(policy, rollouts, costs, basis, settings)
-    raise ValueError(f"no learner {algorithm!r} taking {type(settings).__name__} (known: {ALGORITHMS})")
+    """One update of the learner registered as ``name`` with its ``settings``."""
+    impl = learner(name)
+    if not isinstance(settings, impl.settings):
+        raise ValueError(f"learner {name!r} takes {impl.settings.__name__}, got {type(settings).__name__}")
+    return impl.update(policy, rollouts, costs, basis, settings)
 
 
 @dataclass(frozen=True)
@@ -90,7 +110,7 @@ class LoopSettings:
     hiding the task's cost. Scale it with the task.
     """
 
-    algorithm: Algorithm = "pi2"
+    algorithm: str = DEFAULT_LEARNER
     learner: LearnerSettings | None = None
     exploration: ExplorationSettings = field(default_factory=ExplorationSettings)
     control_cost: float = 1e-8
@@ -99,9 +119,10 @@ class LoopSettings:
     max_updates: int = 100
 
     def __post_init__(self) -> None:
-        if self.algorithm not in ALGORITHMS:
-            raise ValueError(f"algorithm must be one of {ALGORITHMS}, got {self.algorithm!r}")
-        kind = _SETTINGS_TYPES[self.algorithm]
+        if self.algorithm not in LEARNERS:
+            raise ValueError(f"algorithm must be one of {LEARNERS.names()}, got {self.algorithm!r}")
+        impl = learner(self.algorithm)
+        kind = impl.settings
         if self.learner is None:
             object.__setattr__(self, "learner", kind())
         elif not isinstance(self.learner, kind):
@@ -114,11 +135,12 @@ class LoopSettings:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < low:
                 raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-        if self.algorithm == "enac":
-            if self.exploration.learn_goal:
-                raise ValueError("eNAC learns the shape only: turn learn_goal off or pick pi2, pibb or power")
-            if self.n_rollouts < 2:
-                raise ValueError("eNAC needs at least 2 roll-outs per update for its baseline")
+        entry = impl.entry
+        if self.exploration.learn_goal and not entry.learns_goal:
+            able = ", ".join(e.name for e in LEARNERS if e.learns_goal)
+            raise ValueError(f"{entry.label} learns the shape only: turn learn_goal off or pick {able}")
+        if self.n_rollouts < entry.min_rollouts:
+            raise ValueError(f"{entry.label} needs at least {entry.min_rollouts} roll-outs per update")
 
     def to_plain(self) -> dict[str, Any]:
         """Plain, JSON-normalised form (tuples become lists), used to check a restored state's settings."""
@@ -207,6 +229,7 @@ class LearningLoop:
             raise ValueError(
                 f"task goal_bounds must return GoalBounds or None, got {type(self._bounds).__name__}"
             )
+        self._learner = learner(self.settings.algorithm)
         self._weight_std = weight_std(self.settings.exploration, self.basis.response)
         self._rng = np.random.default_rng(seed)
         policy = initial_policy or Policy.from_dmp(dmp)
@@ -332,9 +355,7 @@ class LearningLoop:
 
         else:
             assert s.learner is not None
-            nxt = self._bounded(
-                learner_update(s.algorithm, self._policy, learn, learn_costs, self.basis, s.learner)
-            )
+            nxt = self._bounded(self._learner.update(self._policy, learn, learn_costs, self.basis, s.learner))
             keep = np.argsort(totals, kind="stable")[: s.n_reuse]
             kept = (learn.select(keep), learn_costs.select(keep)) if keep.size else None
 
@@ -360,7 +381,7 @@ class LearningLoop:
 
     def _sample(self, n: int, gamma: float, mean_traj: Array) -> RollOuts:
         s = self.settings
-        if s.algorithm == "enac":
+        if self._learner.entry.explores is Exploration.ACTIONS:
             std = s.exploration.action_std_vector()
             return sample_actions(self._policy, mean_traj, n, std, gamma, self._rng)
         return sample_parameters(

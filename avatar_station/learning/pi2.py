@@ -70,3 +70,8 @@ def pi2_update(
     d_theta = np.einsum("nd,nk->dk", v, w * g) / np.maximum(w.sum(axis=0), 1e-300)[None, :]
     d_goal = p[0] @ eps_g
     return Policy(policy.weights + d_theta, policy.goal + d_goal)
+
+
+# The learner contract (``common.vocabulary``: adding a learner).
+SETTINGS = Pi2Settings
+UPDATE = pi2_update

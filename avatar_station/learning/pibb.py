@@ -40,3 +40,8 @@ def pibb_update(
     d_theta = (p[:, None, None] * (rollouts.weights - policy.weights[None])).sum(axis=0)
     d_goal = p @ (rollouts.goals - policy.goal[None])
     return Policy(policy.weights + d_theta, policy.goal + d_goal)
+
+
+# The learner contract (``common.vocabulary``: adding a learner).
+SETTINGS = PibbSettings
+UPDATE = pibb_update

@@ -148,3 +148,8 @@ def power_update_from_returns(
 def _inverse(var: Array) -> Array:
     """``1/var`` where explored, 0 where not (an unexplored dimension has no exploration to weight)."""
     return np.where(var > 0, 1.0 / np.where(var > 0, var, 1.0), 0.0)
+
+
+# The learner contract (``common.vocabulary``: adding a learner).
+SETTINGS = PowerSettings
+UPDATE = power_update
