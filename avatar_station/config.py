@@ -38,7 +38,15 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
+from pydantic import (
+    AliasChoices,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from common.service import HttpSettings
 from common.vocabulary import DEFAULT_SCENE, SceneName, WorldName
@@ -119,7 +127,11 @@ class PipelineSettings(BaseModel):
     max_attempts: Annotated[int, Field(ge=1, le=20)] = 3
     """Upper limit on deployments per job (a job may ask for fewer)."""
     replan_world: WorldName = "true"
-    replan_goal_learning: bool = True
+    replan_learn_goal: bool = Field(
+        True, validation_alias=AliasChoices("replan_learn_goal", "replan_goal_learning")
+    )
+    """Whether re-planning learns the goal too (with a learner that can). ``replan_goal_learning``, its
+    name before the learning settings had one set of names, is still read."""
     replan_max_updates: Annotated[int, Field(ge=1, le=1000)] = 100
     world_interval: Annotated[float, Field(gt=0.0, le=3600.0)] = 5.0
     """Seconds between WorldState publications (one is also sent after every perception)."""

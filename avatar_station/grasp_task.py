@@ -30,7 +30,8 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
-from typing import Any
+from types import MappingProxyType
+from typing import Any, Final
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -45,12 +46,13 @@ from avatar_station.learning import (
     Policy,
     TaskResult,
     UpdateReport,
-    learner,
+    learner_implementation,
 )
 from avatar_station.learning.loop import LearnerSettings
 from avatar_station.safety import SafetyLimits
 from common.cost import CostTerms, CostWeights, rollout_cost
 from common.dmp import Dmp
+from common.messages import TaskSettings
 from common.scene import OBJECTS, resolve_object
 from common.sim import GraspResult, GraspTiming
 from common.vocabulary import DEFAULT_LEARNER, LEARNERS, WORLDS
@@ -264,6 +266,23 @@ def _first_mean(a: Array, m: int) -> Array:
 
 
 # ---------------------------------------------------------------------------------------------- learning
+TASK_FIELDS: Final[Mapping[str, str]] = MappingProxyType(
+    {
+        "learner": "learner",
+        "max_updates": "max_updates",
+        "rollouts_per_update": "n_rollouts",
+        "goal_learning": "learn_goal",
+        "exploration_position": "shape_std",
+        "exploration_orientation": "shape_angle_std",
+        "exploration_goal": "goal_std",
+        "learning_world": "world",
+    }
+)
+"""Wire name (``TaskSettings``, which cannot rename its fields within schema version 1) → the
+:class:`GraspLearning` field it sets. ``seed`` and ``max_attempts`` are the job's, not the learning's."""
+JOB_FIELDS: Final = frozenset({"seed", "max_attempts"})
+
+
 @dataclass(frozen=True)
 class GraspLearning:
     """How to learn a grasp (exploration levels in metres and radians at the first update).
@@ -286,9 +305,14 @@ class GraspLearning:
       ``check_success`` = 75 % of them (one draw would stop on luck). Measured with a 3 cm position
       uncertainty, learning there does not make the grasp more robust than the DMP decoded at the
       perceived pose (which is centred in the uncertainty); with 1.5 cm the DMP alone passes the check.
+
+    The field names are the project's names for these settings (the learning loop, the exploration and
+    the experiments use the same ones). A job's wire settings (``common.messages.TaskSettings``, schema
+    version 1) spell some of them differently; :data:`TASK_FIELDS` maps them, once, and
+    :meth:`from_task` applies it.
     """
 
-    algorithm: str = DEFAULT_LEARNER
+    learner: str = DEFAULT_LEARNER
     world: World = "randomized"
     max_updates: int = 100
     n_rollouts: int = 7
@@ -306,7 +330,7 @@ class GraspLearning:
     bound_sigmas: float = 3.0
     check_draws: int = 8
     check_success: float = 0.75
-    learner: LearnerSettings | None = None
+    learner_settings: LearnerSettings | None = None
 
     def __post_init__(self) -> None:
         if self.world not in WORLDS:
@@ -333,13 +357,32 @@ class GraspLearning:
             )
         if not (isinstance(self.check_success, int | float) and 0.0 < self.check_success <= 1.0):
             raise ValueError(f"GraspLearning.check_success must be in (0, 1], got {self.check_success!r}")
-        self.loop_settings()  # validates the rest (algorithm, counts, eNAC without goal learning)
+        self.loop_settings()  # validates the rest (learner, counts, goal learning only if it can)
+
+    @classmethod
+    def from_task(
+        cls,
+        task: TaskSettings,
+        *,
+        world: str | None = None,
+        learn_goal: bool | None = None,
+        max_updates: int | None = None,
+    ) -> GraspLearning:
+        """The learning a job's wire settings ask for (:data:`TASK_FIELDS`), with the avatar's own
+        ``world``, ``learn_goal`` and ``max_updates`` where given (re-planning after a failed deployment).
+        Goal learning is asked of a learner only if it can learn the goal (eNAC explores actions, not
+        the goal: it learns the shape only); the other settings keep these defaults."""
+        values: dict[str, Any] = {ours: getattr(task, wire) for wire, ours in TASK_FIELDS.items()}
+        overrides = {"world": world, "learn_goal": learn_goal, "max_updates": max_updates}
+        values.update({k: v for k, v in overrides.items() if v is not None})
+        values["learn_goal"] = values["learn_goal"] and LEARNERS[values["learner"]].learns_goal
+        return cls(**values)
 
     def loop_settings(self) -> LoopSettings:
         """The learning loop's settings for these choices (``h`` goes to the learners that have one)."""
-        settings = self.learner
-        if settings is None and self.algorithm in LEARNERS:
-            settings = learner(self.algorithm).make_settings(h=self.h)
+        settings = self.learner_settings
+        if settings is None and self.learner in LEARNERS:
+            settings = learner_implementation(self.learner).make_settings(h=self.h)
         p, a = self.shape_std, self.shape_angle_std
         exploration = ExplorationSettings(
             shape_std=(p, p, p, a, a, a),
@@ -348,8 +391,8 @@ class GraspLearning:
             action_std=(self.action_std,) * 3 + (self.action_angle_std,) * 3,
         )
         return LoopSettings(
-            algorithm=self.algorithm,
-            learner=settings,
+            learner=self.learner,
+            learner_settings=settings,
             exploration=exploration,
             control_cost=self.control_cost,
             n_rollouts=self.n_rollouts,

@@ -38,9 +38,9 @@ from avatar_station.safety import check_deployment
 from avatar_station.store import JobRecord, JobStore
 from common import codec
 from common.dmp import Dmp
-from common.messages import JobRequest, TaskSettings
+from common.messages import JobRequest
 from common.sim import LIFT_SUCCESS
-from common.vocabulary import LEARNERS, JobState
+from common.vocabulary import JobState
 
 log = logging.getLogger(__name__)
 
@@ -52,21 +52,6 @@ class _Stop(Exception):
         super().__init__(reason)
         self.reason = reason
         self.requeue = requeue
-
-
-def learning_for(task: TaskSettings, *, world: str, learn_goal: bool, max_updates: int) -> GraspLearning:
-    """The grasp learner's settings for a job's task settings (goal learning only with a learner that can
-    learn the goal: eNAC explores actions, not the goal)."""
-    return GraspLearning(
-        algorithm=task.learner,
-        world=world,
-        max_updates=max_updates,
-        n_rollouts=task.rollouts_per_update,
-        learn_goal=learn_goal and LEARNERS[task.learner].learns_goal,
-        goal_std=task.exploration_goal,
-        shape_std=task.exploration_position,
-        shape_angle_std=task.exploration_orientation,
-    )
 
 
 def _dmp_json(d: Dmp) -> dict[str, Any]:
@@ -326,23 +311,17 @@ class Pipeline:
     ) -> GraspPlan:
         job_id = rec.job_id
         if attempt == 0:
-            world, base, plan_setup = request.task.learning_world, received, setup
-            learning = learning_for(
-                request.task,
-                world=world,
-                learn_goal=request.task.goal_learning,
-                max_updates=request.task.max_updates,
-            )
+            base, plan_setup = received, setup
+            learning = GraspLearning.from_task(request.task)
         else:
-            world = self.settings.replan_world
             last = self.store.artifact(job_id, f"policy-{attempt - 1}")
             assert last is not None, "every finished attempt stores its policy"
             base = replace(Dmp.from_arrays(last), start=setup.hand_start)
             plan_setup = replace(setup, demo_object_pose=setup.perceived_pose)  # already decoded
-            learning = learning_for(
+            learning = GraspLearning.from_task(
                 request.task,
-                world=world,
-                learn_goal=self.settings.replan_goal_learning,
+                world=self.settings.replan_world,
+                learn_goal=self.settings.replan_learn_goal,
                 max_updates=self.settings.replan_max_updates,
             )
         checkpoint = self.store.load_checkpoint(job_id)
@@ -356,12 +335,12 @@ class Pipeline:
             "costs": [c for a in attempts for c in a["costs"]],
             "best_cost": min((a["best_cost"] for a in attempts if a["best_cost"] is not None), default=None),
         }
-        progress = self._progress(job_id, attempt, world, before)
+        progress = self._progress(job_id, attempt, learning.world, before)
         return learn_grasp(
             base,
             plan_setup,
             self.evaluator,
-            learning,  # type: ignore[arg-type]
+            learning,
             seed=request.task.seed + 1000 * attempt,
             progress=progress,
             state=state,

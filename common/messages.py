@@ -299,6 +299,12 @@ class TaskSettings(WireModel):
     perception errors that break the DMP alone; 1 cm of shape exploration barely moves the end pose.
     The first attempt learns in ``learning_world``; after a failed deployment the avatar re-plans in its
     configured re-plan world (``true`` by default, the paper's stand-in for learning on the robot).
+
+    These field names are the wire's (schema version 1) and stay; the rest of the project names the same
+    settings as the learning loop does (``rollouts_per_update`` is ``n_rollouts``, ``goal_learning``
+    ``learn_goal``, ``exploration_position``/``_orientation``/``_goal`` are ``shape_std``,
+    ``shape_angle_std`` and ``goal_std``, ``learning_world`` is ``world``), mapped in one place:
+    ``avatar_station.grasp_task.TASK_FIELDS``.
     """
 
     learner: LearnerName = DEFAULT_LEARNER

@@ -200,13 +200,13 @@ def test_a_resumed_learning_run_equals_an_uninterrupted_one(
 
 def test_learning_settings_map_to_the_loop_and_refuse_nonsense() -> None:
     s = GraspLearning(goal_std=0.02, goal_z_std=0.005, shape_std=0.01, shape_angle_std=0.02).loop_settings()
-    assert s.algorithm == "pi2" and s.n_rollouts == 7 and s.n_reuse == 2 and s.max_updates == 100
+    assert s.learner == "pi2" and s.n_rollouts == 7 and s.n_reuse == 2 and s.max_updates == 100
     assert s.exploration.learn_goal and s.exploration.goal_std == (0.02, 0.02, 0.005, 0.0, 0.0, 0.0)
     assert s.exploration.shape_std == (0.01, 0.01, 0.01, 0.02, 0.02, 0.02)
-    assert GraspLearning(algorithm="enac", learn_goal=False).loop_settings().algorithm == "enac"
+    assert GraspLearning(learner="enac", learn_goal=False).loop_settings().learner == "enac"
     with pytest.raises(ValueError, match="eNAC"):
-        GraspLearning(algorithm="enac")  # eNAC explores actions, not the goal
-    for bad in ({"world": "dream"}, {"goal_std": -0.01}, {"max_updates": -1}, {"algorithm": "sgd"}):
+        GraspLearning(learner="enac")  # eNAC explores actions, not the goal
+    for bad in ({"world": "dream"}, {"goal_std": -0.01}, {"max_updates": -1}, {"learner": "sgd"}):
         with pytest.raises(ValueError):
             GraspLearning(**bad)  # type: ignore[arg-type]
 

@@ -121,7 +121,7 @@ def _strip_wall(state: dict[str, Any]) -> dict[str, Any]:
 
 
 @pytest.mark.parametrize(
-    ("algorithm", "exploration"),
+    ("learner", "exploration"),
     [
         ("pi2", ExplorationSettings(learn_goal=True)),
         ("pibb", ExplorationSettings(learn_goal=True)),
@@ -130,11 +130,11 @@ def _strip_wall(state: dict[str, Any]) -> dict[str, Any]:
     ],
 )
 def test_resumed_loop_is_bit_identical_to_an_uninterrupted_one(
-    problem: Problem, algorithm: str, exploration: ExplorationSettings
+    problem: Problem, learner: str, exploration: ExplorationSettings
 ) -> None:
     dmp, task = problem
     task = dataclasses.replace(_never(task), bounds=GoalBounds(dmp.goal - 0.01, dmp.goal + 0.01))
-    settings = LoopSettings(algorithm=algorithm, exploration=exploration, max_updates=12)
+    settings = LoopSettings(learner=learner, exploration=exploration, max_updates=12)
     straight = LearningLoop(dmp, task, settings, seed=7)
     straight.run()
 
@@ -151,6 +151,28 @@ def test_resumed_loop_is_bit_identical_to_an_uninterrupted_one(
     a = [dataclasses.replace(r, wall_time=0.0) for r in second.history]
     b = [dataclasses.replace(r, wall_time=0.0) for r in straight.history]
     assert a == b and len(a) == 13
+
+
+def test_a_checkpoint_of_the_older_state_format_resumes_bit_identically(problem: Problem) -> None:
+    """Format 1 (before the learning settings had one set of names) called the learner ``algorithm`` and
+    its settings ``learner``: a job checkpointed by that build resumes after an upgrade."""
+    dmp, task = problem
+    settings = LoopSettings(learner="pibb", max_updates=8)
+    straight = LearningLoop(dmp, _never(task), settings, seed=3)
+    straight.run()
+    first = LearningLoop(dmp, _never(task), settings, seed=3)
+    first.run(max_steps=4)
+    old = json.loads(json.dumps(first.state()))
+    old["format"] = "mmt.learning.loop/1"
+    s = old["settings"]
+    old["settings"] = {"algorithm": s.pop("learner"), "learner": s.pop("learner_settings"), **s}
+    resumed = LearningLoop.restore(dmp, _never(task), settings, old)
+    assert resumed.update == 4
+    resumed.run()
+    assert resumed.policy == straight.policy
+    assert _strip_wall(resumed.state()) == _strip_wall(straight.state())
+    with pytest.raises(ValueError, match="different loop settings"):  # still checked after the upgrade
+        LearningLoop.restore(dmp, _never(task), LoopSettings(learner="pi2", max_updates=8), old)
 
 
 class FlakyTask:
@@ -173,7 +195,7 @@ class FlakyTask:
 
 def test_a_failed_update_leaves_the_loop_unchanged_and_can_be_retried(problem: Problem) -> None:
     dmp, task = problem
-    settings = LoopSettings(algorithm="pibb", max_updates=6)
+    settings = LoopSettings(learner="pibb", max_updates=6)
     straight = LearningLoop(dmp, _never(task), settings, seed=4)
     straight.run()
     flaky = LearningLoop(dmp, FlakyTask(_never(task), fail_on=3), settings, seed=4)
@@ -234,15 +256,15 @@ def test_bad_task_output_raises_a_clear_error(
 
 
 def test_settings_validation() -> None:
-    with pytest.raises(ValueError, match="algorithm"):
-        LoopSettings(algorithm="sgd")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="learner must be one of"):
+        LoopSettings(learner="sgd")
     with pytest.raises(ValueError, match="takes PowerSettings"):
-        LoopSettings(algorithm="power", learner=Pi2Settings())
+        LoopSettings(learner="power", learner_settings=Pi2Settings())
     with pytest.raises(ValueError, match="shape only"):
-        LoopSettings(algorithm="enac", exploration=ExplorationSettings(learn_goal=True))
+        LoopSettings(learner="enac", exploration=ExplorationSettings(learn_goal=True))
     with pytest.raises(ValueError, match="n_rollouts"):
         LoopSettings(n_rollouts=0)
     with pytest.raises(ValueError, match="control_cost"):
         LoopSettings(control_cost=float("nan"))
-    assert isinstance(LoopSettings(algorithm="power").learner, PowerSettings)
+    assert isinstance(LoopSettings(learner="power").learner_settings, PowerSettings)
     assert json.loads(json.dumps(LoopSettings().to_plain())) == LoopSettings().to_plain()

@@ -34,18 +34,18 @@ def _curve(dmp: Dmp, task: ViaPointTask, settings: LoopSettings, seed: int, upda
     return np.array([r.mean_cost for r in h])
 
 
-@pytest.mark.parametrize("algorithm", ["pi2", "power"])
-def test_pi2_and_power_cut_the_cost_by_90_percent_within_30_updates(problem: Problem, algorithm: str) -> None:
+@pytest.mark.parametrize("learner", ["pi2", "power"])
+def test_pi2_and_power_cut_the_cost_by_90_percent_within_30_updates(problem: Problem, learner: str) -> None:
     dmp, task = problem
     for seed in SEEDS:
-        c = _curve(dmp, task, LoopSettings(algorithm=algorithm), seed, 30)
+        c = _curve(dmp, task, LoopSettings(learner=learner), seed, 30)
         assert c[30] <= 0.1 * c[0], (seed, c[30] / c[0])  # measured 0.023–0.058 over 10 seeds
 
 
 def test_pibb_lowers_the_cost(problem: Problem) -> None:
     dmp, task = problem
     for seed in SEEDS:
-        c = _curve(dmp, task, LoopSettings(algorithm="pibb"), seed, 30)
+        c = _curve(dmp, task, LoopSettings(learner="pibb"), seed, 30)
         assert c[30] <= 0.2 * c[0], (seed, c[30] / c[0])  # measured 0.029–0.063 over 10 seeds
 
 
@@ -54,7 +54,7 @@ def test_enac_lowers_the_cost_slowly(problem: Problem) -> None:
     dmp, task = problem
     ratios = []
     for seed in SEEDS:
-        c = _curve(dmp, task, LoopSettings(algorithm="enac"), seed, 30)
+        c = _curve(dmp, task, LoopSettings(learner="enac"), seed, 30)
         ratios.append(c[30] / c[0])
         assert c[30] < 0.8 * c[0], (seed, c[30] / c[0])
     pi2 = [(lambda c: c[30] / c[0])(_curve(dmp, task, LoopSettings(), s, 30)) for s in SEEDS]
@@ -65,8 +65,8 @@ def _end_target_task(dmp: Dmp, offset: np.ndarray, bounds: GoalBounds | None) ->
     return ViaPointTask(end_target=tuple(dmp.goal[:3] + offset), bounds=bounds)
 
 
-@pytest.mark.parametrize("algorithm", ["pi2", "pibb"])
-def test_goal_learning_reaches_a_target_off_the_demo_goal(problem: Problem, algorithm: str) -> None:
+@pytest.mark.parametrize("learner", ["pi2", "pibb"])
+def test_goal_learning_reaches_a_target_off_the_demo_goal(problem: Problem, learner: str) -> None:
     dmp, _ = problem
     offset = np.array([0.03, -0.02, -0.03])
     bounds = GoalBounds(dmp.goal - np.array([0.06, 0.06, 0.06, 0, 0, 0]), dmp.goal + 0.06)
@@ -74,7 +74,7 @@ def test_goal_learning_reaches_a_target_off_the_demo_goal(problem: Problem, algo
     ex = ExplorationSettings(learn_goal=True)
     for seed in SEEDS:
         goals: list[np.ndarray] = []
-        loop = LearningLoop(dmp, task, LoopSettings(algorithm=algorithm, exploration=ex), seed=seed)
+        loop = LearningLoop(dmp, task, LoopSettings(learner=learner, exploration=ex), seed=seed)
         loop.callback = lambda _r, loop=loop, goals=goals: goals.append(loop.policy.goal)
         result = loop.run(max_steps=31)
         assert result.succeeded, seed  # within 5 mm of the target (measured: 8–25 updates)
@@ -83,7 +83,7 @@ def test_goal_learning_reaches_a_target_off_the_demo_goal(problem: Problem, algo
 
     # Shape learning alone does not get there: the forcing fades with the phase, so the end pose barely
     # moves away from the goal (measured: 4.7 cm down to 2.8 cm in 30 updates).
-    shape_only = LearningLoop(dmp, task, LoopSettings(algorithm=algorithm), seed=SEEDS[0]).run(max_steps=31)
+    shape_only = LearningLoop(dmp, task, LoopSettings(learner=learner), seed=SEEDS[0]).run(max_steps=31)
     assert not shape_only.succeeded
     assert shape_only.history[-1].metrics["end_error"] > 0.02
 
@@ -103,8 +103,8 @@ class EndRecorder:
         return self.inner.goal_bounds()
 
 
-@pytest.mark.parametrize("algorithm", ["pi2", "pibb", "power"])
-def test_goal_stays_within_bounds_when_the_target_lies_outside(problem: Problem, algorithm: str) -> None:
+@pytest.mark.parametrize("learner", ["pi2", "pibb", "power"])
+def test_goal_stays_within_bounds_when_the_target_lies_outside(problem: Problem, learner: str) -> None:
     """The target is 3 cm below the demo goal, the bound 1 cm: sampled and learned goals stop at it."""
     dmp, _ = problem
     lower = dmp.goal - np.array([0.05, 0.05, 0.01, 0, 0, 0])
@@ -112,7 +112,7 @@ def test_goal_stays_within_bounds_when_the_target_lies_outside(problem: Problem,
     bounds = GoalBounds(lower, upper)
     rec = EndRecorder(_end_target_task(dmp, np.array([0.03, -0.02, -0.03]), bounds))
     ex = ExplorationSettings(learn_goal=True, shape_mask=(False,) * 6)
-    loop = LearningLoop(dmp, rec, LoopSettings(algorithm=algorithm, exploration=ex), seed=3)
+    loop = LearningLoop(dmp, rec, LoopSettings(learner=learner, exploration=ex), seed=3)
     result = loop.run(max_steps=40)
     ends = np.concatenate(rec.ends)
     assert np.all(ends[:, :3] >= lower[:3] - 1e-4) and np.all(ends[:, :3] <= upper[:3] + 1e-4)
@@ -125,5 +125,5 @@ def test_goal_stays_within_bounds_when_the_target_lies_outside(problem: Problem,
 def test_benchmark_rows() -> None:
     from avatar_station.learning.benchmark import run_viapoint_benchmark
 
-    (row,) = run_viapoint_benchmark(algorithms=["pi2"], seeds=[0], updates=5)
-    assert row.algorithm == "pi2" and 0 < row.cost_ratio < 1 and row.updates_to_success == 12
+    (row,) = run_viapoint_benchmark(learners=["pi2"], seeds=[0], updates=5)
+    assert row.learner == "pi2" and 0 < row.cost_ratio < 1 and row.updates_to_success == 12

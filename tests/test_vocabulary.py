@@ -7,6 +7,7 @@ learned with by the loop, and planned by the experiments; unregistered, it is re
 
 from __future__ import annotations
 
+import dataclasses
 import textwrap
 from pathlib import Path
 
@@ -16,9 +17,9 @@ from pydantic import ValidationError
 from avatar_station.config import AvatarConfig
 from avatar_station.experiments import cli as experiment_cli
 from avatar_station.experiments.sweeps import REDUCED, plan
-from avatar_station.learning import LearningLoop, LoopSettings, learner
+from avatar_station.grasp_task import JOB_FIELDS, TASK_FIELDS, GraspLearning
+from avatar_station.learning import LearningLoop, LoopSettings, learner_implementation
 from avatar_station.learning.viapoint import standard_problem
-from avatar_station.pipeline import learning_for
 from common import codec
 from common.messages import JobRequest, TaskSettings
 from common.operator import scripted_demo
@@ -119,24 +120,24 @@ def test_a_registered_learner_is_accepted_by_the_wire_and_the_configs(greedy: Le
 def test_a_registered_learner_learns_in_the_loop_with_its_capabilities(greedy: Learner) -> None:
     dmp, task = standard_problem()
     with LEARNERS.registered(greedy):
-        impl = learner("greedy")
+        impl = learner_implementation("greedy")
         assert impl.entry == greedy and impl.settings.__name__ == "GreedySettings"
-        loop = LearningLoop(dmp, task, LoopSettings(algorithm="greedy", max_updates=20), seed=1)
+        loop = LearningLoop(dmp, task, LoopSettings(learner="greedy", max_updates=20), seed=1)
         result = loop.run(max_steps=12)
         costs = [h.mean_cost for h in result.history]
         assert costs[-1] < 0.5 * costs[0], "the greedy learner must reduce the via-point cost"
         # Its capabilities are read from its entry: it cannot learn the goal, so a job asking for goal
         # learning with it learns the shape only (as eNAC does), and the loop refuses goal learning.
-        settings = learning_for(TaskSettings(learner="greedy"), world="true", learn_goal=True, max_updates=5)
+        settings = GraspLearning.from_task(TaskSettings(learner="greedy"), world="true", max_updates=5)
         loop_settings = settings.loop_settings()
-        assert loop_settings.algorithm == "greedy" and not loop_settings.exploration.learn_goal
+        assert loop_settings.learner == "greedy" and not loop_settings.exploration.learn_goal
         with pytest.raises(ValueError, match="Greedy learns the shape only"):
-            LoopSettings(algorithm="greedy", exploration=loop_settings.exploration.__class__(learn_goal=True))
+            LoopSettings(learner="greedy", exploration=loop_settings.exploration.__class__(learn_goal=True))
         # The experiments' sweeps run every registered learner unless told otherwise.
         assert "greedy" in {spec.learner for spec in plan(["curve"], REDUCED, "floating")}
     assert "greedy" not in {spec.learner for spec in plan(["curve"], REDUCED, "floating")}
-    with pytest.raises(ValueError, match="algorithm must be one of"):
-        LoopSettings(algorithm="greedy")
+    with pytest.raises(ValueError, match="learner must be one of"):
+        LoopSettings(learner="greedy")
 
 
 def test_learner_capabilities_replace_name_checks() -> None:
@@ -144,14 +145,45 @@ def test_learner_capabilities_replace_name_checks() -> None:
     assert enac.explores is Exploration.ACTIONS and not enac.learns_goal and enac.min_rollouts == 2
     assert all(LEARNERS[n].explores is Exploration.PARAMETERS for n in ("pi2", "pibb", "power"))
     with pytest.raises(ValueError, match="eNAC needs at least 2 roll-outs"):
-        LoopSettings(algorithm="enac", n_rollouts=1)
-    assert (
-        learning_for(TaskSettings(learner="enac"), world="true", learn_goal=True, max_updates=3).learn_goal
-        is False
+        LoopSettings(learner="enac", n_rollouts=1)
+    assert GraspLearning.from_task(TaskSettings(learner="enac")).learn_goal is False
+    assert GraspLearning.from_task(TaskSettings(learner="power")).learn_goal is True
+
+
+def test_the_wire_names_of_the_learning_settings_are_mapped_once() -> None:
+    """``TaskSettings`` keeps its schema-version-1 field names; every one of them is either mapped to the
+    project's name (``GraspLearning``, the loop and the experiments) or belongs to the job."""
+    wire = set(TaskSettings.model_fields)
+    assert wire == set(TASK_FIELDS) | JOB_FIELDS and not set(TASK_FIELDS) & JOB_FIELDS
+    assert set(TASK_FIELDS.values()) <= {f.name for f in dataclasses.fields(GraspLearning)}
+    task = TaskSettings(
+        learner="pibb",
+        max_updates=17,
+        rollouts_per_update=5,
+        goal_learning=False,
+        exploration_position=0.02,
+        exploration_orientation=0.03,
+        exploration_goal=0.05,
+        learning_world="randomized",
     )
-    assert learning_for(
-        TaskSettings(learner="power"), world="true", learn_goal=True, max_updates=3
-    ).learn_goal
+    learning = GraspLearning.from_task(task)
+    assert (learning.learner, learning.max_updates, learning.n_rollouts, learning.learn_goal) == (
+        "pibb",
+        17,
+        5,
+        False,
+    )
+    assert (learning.shape_std, learning.shape_angle_std, learning.goal_std, learning.world) == (
+        0.02,
+        0.03,
+        0.05,
+        "randomized",
+    )
+    replan = GraspLearning.from_task(task, world="true", learn_goal=True, max_updates=40)
+    assert (replan.world, replan.learn_goal, replan.max_updates, replan.goal_std) == ("true", True, 40, 0.05)
+    exploration = learning.loop_settings().exploration
+    assert exploration.shape_std == (0.02, 0.02, 0.02, 0.03, 0.03, 0.03)
+    assert replan.loop_settings().exploration.goal_std == (0.05, 0.05, 0.01, 0.0, 0.0, 0.0)
 
 
 def test_a_module_that_breaks_the_learner_contract_is_refused_clearly(
@@ -161,7 +193,7 @@ def test_a_module_that_breaks_the_learner_contract_is_refused_clearly(
     monkeypatch.syspath_prepend(str(tmp_path))
     broken = Learner(name="broken", module="mmt_not_a_learner")
     with LEARNERS.registered(broken), pytest.raises(TypeError, match="must define SETTINGS"):
-        learner("broken")
+        learner_implementation("broken")
 
 
 def test_registry_names_errors_and_duplicates() -> None:
@@ -191,3 +223,13 @@ def test_the_project_registries() -> None:
         AvatarConfig.model_validate({"pipeline": {"replan_world": "dream"}})
     for kind in OBJECT_KINDS:  # every kind the wire accepts has an object in the scene
         assert OBJECTS[resolve_object(kind.name)].shape == kind.shape
+
+
+def test_the_avatar_config_still_reads_the_old_name_of_replan_goal_learning() -> None:
+    old = AvatarConfig.model_validate({"pipeline": {"replan_goal_learning": False}})
+    assert old.pipeline.replan_learn_goal is False
+    assert (
+        AvatarConfig.model_validate({"pipeline": {"replan_learn_goal": False}}).pipeline.replan_learn_goal
+        is False
+    )
+    assert AvatarConfig().pipeline.replan_learn_goal is True

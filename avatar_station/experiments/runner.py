@@ -173,7 +173,7 @@ class Runner:
         """The paper's loop (7 roll-outs + 2 reused, 100-update schedule) in the true world, learning the
         goal with every learner that can (eNAC explores actions, not the goal: it learns the shape only)."""
         return GraspLearning(
-            algorithm=spec.learner,
+            learner=spec.learner,
             world="true",
             max_updates=SCHEDULE_UPDATES,
             learn_goal=LEARNERS[spec.learner].learns_goal,

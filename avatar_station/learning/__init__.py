@@ -43,7 +43,7 @@ from avatar_station.learning.loop import (
     LoopResult,
     LoopSettings,
     UpdateReport,
-    learner,
+    learner_implementation,
     learner_update,
 )
 from avatar_station.learning.pi2 import Pi2Settings, pi2_update
@@ -80,7 +80,7 @@ __all__ = [
     "decay",
     "enac_gradient",
     "enac_update",
-    "learner",
+    "learner_implementation",
     "learner_update",
     "peak_deviation_std",
     "pi2_update",

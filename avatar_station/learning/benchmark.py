@@ -20,29 +20,29 @@ from common.vocabulary import LEARNERS
 
 @dataclass(frozen=True)
 class BenchmarkRow:
-    algorithm: str
+    learner: str
     seed: int
     cost_ratio: float
     updates_to_success: int | None
 
 
 def run_viapoint_benchmark(
-    algorithms: Sequence[str] | None = None, seeds: Sequence[int] = range(10), updates: int = 30
+    learners: Sequence[str] | None = None, seeds: Sequence[int] = range(10), updates: int = 30
 ) -> list[BenchmarkRow]:
     """One row per learner (default: every registered one) and seed (default settings, 5 cm via-point
     offset)."""
-    algorithms = LEARNERS.names() if algorithms is None else algorithms
+    learners = LEARNERS.names() if learners is None else learners
     dmp, task = standard_problem()
     never = dataclasses.replace(task, tolerance=1e-12)
     rows = []
-    for algorithm in algorithms:
-        settings = LoopSettings(algorithm=algorithm)
+    for name in learners:
+        settings = LoopSettings(learner=name)
         for seed in seeds:
             h = LearningLoop(dmp, never, settings, seed=seed).run(max_steps=updates + 1).history
             solved = LearningLoop(dmp, task, settings, seed=seed).run()
             rows.append(
                 BenchmarkRow(
-                    algorithm,
+                    name,
                     seed,
                     h[-1].mean_cost / h[0].mean_cost,
                     solved.updates if solved.succeeded else None,
@@ -59,13 +59,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     rows = run_viapoint_benchmark(seeds=range(args.seeds), updates=args.updates)
     header = f"cost/initial after {args.updates}"
     print(f"{'learner':8s} {header:28s} updates to 5 mm (median, failures)")
-    for algorithm in LEARNERS.names():
-        mine = [r for r in rows if r.algorithm == algorithm]
+    for name in LEARNERS.names():
+        mine = [r for r in rows if r.learner == name]
         ratios = [r.cost_ratio for r in mine]
         solved = [r.updates_to_success for r in mine if r.updates_to_success is not None]
         median = statistics.median(solved) if solved else float("nan")
         spread = f"{statistics.median(ratios):.3f} [{min(ratios):.3f}, {max(ratios):.3f}]"
-        print(f"{algorithm:8s} {spread:28s} {median:.1f}, {len(mine) - len(solved)} of {len(mine)} failed")
+        print(f"{name:8s} {spread:28s} {median:.1f}, {len(mine) - len(solved)} of {len(mine)} failed")
 
 
 if __name__ == "__main__":

@@ -50,7 +50,8 @@ Array = NDArray[np.float64]
 LearnerSettings = Any
 """A learner's settings: an instance of its module's ``SETTINGS`` dataclass."""
 Update = Callable[[Policy, RollOuts, Costs, PolicyBasis, Any], Policy]
-STATE_FORMAT = "mmt.learning.loop/1"
+STATE_FORMAT = "mmt.learning.loop/2"
+"""The format of :meth:`LearningLoop.state`; states of older formats are upgraded (:func:`upgrade_state`)."""
 
 
 @dataclass(frozen=True)
@@ -68,7 +69,7 @@ class LearnerImplementation:
         return self.settings(**{k: v for k, v in shared.items() if k in names})
 
 
-def learner(name: str) -> LearnerImplementation:
+def learner_implementation(name: str) -> LearnerImplementation:
     """The learner registered as ``name``, its module imported (``UnknownName`` if there is none)."""
     return _implementation(LEARNERS[name])
 
@@ -94,7 +95,7 @@ def learner_update(
     settings: LearnerSettings,
 ) -> Policy:
     """One update of the learner registered as ``name`` with its ``settings``."""
-    impl = learner(name)
+    impl = learner_implementation(name)
     if not isinstance(settings, impl.settings):
         raise ValueError(f"learner {name!r} takes {impl.settings.__name__}, got {type(settings).__name__}")
     return impl.update(policy, rollouts, costs, basis, settings)
@@ -102,7 +103,8 @@ def learner_update(
 
 @dataclass(frozen=True)
 class LoopSettings:
-    """The loop's configuration; ``learner`` defaults to the algorithm's default settings.
+    """The loop's configuration: the learner (a name in ``common.vocabulary.LEARNERS``) and its settings
+    (default: its defaults), the exploration, the control cost and the update counts.
 
     ``control_cost`` is ``r`` in ``R = r I_K``: the weight of ``½ θᵀRθ`` per second of trajectory. Its
     default (1e-8) suits weights of order 10–100 (a DMP fitted to a reach of tens of centimetres in a few
@@ -110,8 +112,8 @@ class LoopSettings:
     hiding the task's cost. Scale it with the task.
     """
 
-    algorithm: str = DEFAULT_LEARNER
-    learner: LearnerSettings | None = None
+    learner: str = DEFAULT_LEARNER
+    learner_settings: LearnerSettings | None = None
     exploration: ExplorationSettings = field(default_factory=ExplorationSettings)
     control_cost: float = 1e-8
     n_rollouts: int = 7
@@ -119,16 +121,15 @@ class LoopSettings:
     max_updates: int = 100
 
     def __post_init__(self) -> None:
-        if self.algorithm not in LEARNERS:
-            raise ValueError(f"algorithm must be one of {LEARNERS.names()}, got {self.algorithm!r}")
-        impl = learner(self.algorithm)
+        if self.learner not in LEARNERS:
+            raise ValueError(f"learner must be one of {LEARNERS.names()}, got {self.learner!r}")
+        impl = learner_implementation(self.learner)
         kind = impl.settings
-        if self.learner is None:
-            object.__setattr__(self, "learner", kind())
-        elif not isinstance(self.learner, kind):
-            raise ValueError(
-                f"algorithm {self.algorithm!r} takes {kind.__name__}, got {type(self.learner).__name__}"
-            )
+        if self.learner_settings is None:
+            object.__setattr__(self, "learner_settings", kind())
+        elif not isinstance(self.learner_settings, kind):
+            got = type(self.learner_settings).__name__
+            raise ValueError(f"learner {self.learner!r} takes {kind.__name__}, got {got}")
         if not (math.isfinite(self.control_cost) and self.control_cost >= 0):
             raise ValueError(f"control_cost must be non-negative and finite, got {self.control_cost!r}")
         for name, low in (("n_rollouts", 1), ("n_reuse", 0), ("max_updates", 0)):
@@ -229,7 +230,7 @@ class LearningLoop:
             raise ValueError(
                 f"task goal_bounds must return GoalBounds or None, got {type(self._bounds).__name__}"
             )
-        self._learner = learner(self.settings.algorithm)
+        self._learner = learner_implementation(self.settings.learner)
         self._weight_std = weight_std(self.settings.exploration, self.basis.response)
         self._rng = np.random.default_rng(seed)
         policy = initial_policy or Policy.from_dmp(dmp)
@@ -354,8 +355,8 @@ class LearningLoop:
                 self._succeeded = success
 
         else:
-            assert s.learner is not None
-            nxt = self._bounded(self._learner.update(self._policy, learn, learn_costs, self.basis, s.learner))
+            update = self._learner.update(self._policy, learn, learn_costs, self.basis, s.learner_settings)
+            nxt = self._bounded(update)
             keep = np.argsort(totals, kind="stable")[: s.n_reuse]
             kept = (learn.select(keep), learn_costs.select(keep)) if keep.size else None
 
@@ -434,11 +435,9 @@ class LearningLoop:
         *,
         callback: Callable[[UpdateReport], None] | None = None,
     ) -> LearningLoop:
-        """A loop continuing from :meth:`state`; the DMP and settings must be those it was made with."""
-        if state.get("format") != STATE_FORMAT:
-            raise ValueError(
-                f"not a learning-loop state (format {state.get('format')!r}, want {STATE_FORMAT!r})"
-            )
+        """A loop continuing from :meth:`state` (or an older format's, upgraded); the DMP and settings
+        must be those it was made with."""
+        state = upgrade_state(state)
         loop = cls(dmp, task, settings, callback=callback)
         if state.get("settings") != loop.settings.to_plain():
             raise ValueError("the state was made with different loop settings")
@@ -468,6 +467,31 @@ class LearningLoop:
         if loop._policy.n_basis != loop.basis.n_basis or loop._policy.goal.shape != (N_DIMS,):
             raise ValueError("the state's policy does not fit the DMP")
         return loop
+
+
+def _settings_v1(state: Mapping[str, Any]) -> dict[str, Any]:
+    """Format 1 named the learner ``algorithm`` and its settings ``learner`` (now ``learner`` and
+    ``learner_settings``, the names used everywhere else)."""
+    settings = dict(state.get("settings") or {})
+    if "algorithm" in settings:
+        settings["learner_settings"] = settings.pop("learner", None)
+        settings["learner"] = settings.pop("algorithm")
+    return {**state, "format": "mmt.learning.loop/2", "settings": settings}
+
+
+_UPGRADES: dict[str, Callable[[Mapping[str, Any]], dict[str, Any]]] = {"mmt.learning.loop/1": _settings_v1}
+
+
+def upgrade_state(state: Mapping[str, Any]) -> Mapping[str, Any]:
+    """``state`` in :data:`STATE_FORMAT`, upgraded step by step from an older format (a checkpoint written
+    by an older build resumes); ``ValueError`` if it is not a learning-loop state of a known format."""
+    seen = 0
+    while state.get("format") in _UPGRADES and seen <= len(_UPGRADES):
+        state = _UPGRADES[state["format"]](state)
+        seen += 1
+    if state.get("format") != STATE_FORMAT:
+        raise ValueError(f"not a learning-loop state (format {state.get('format')!r}, want {STATE_FORMAT!r})")
+    return state
 
 
 def _plain_float(v: float) -> float | None:
