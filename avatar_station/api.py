@@ -20,7 +20,7 @@ learns.
 from __future__ import annotations
 
 import logging
-from typing import Annotated, Any, Protocol
+from typing import Annotated, Protocol
 
 import anyio.to_thread
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Response
@@ -28,6 +28,7 @@ from pydantic import BaseModel, Field
 
 from avatar_station.render import NoTrajectory, RenderUnavailable
 from avatar_station.store import JobRecord, JobStore
+from common.records import EventView, Health, JobView
 from common.service import bearer_guard
 
 log = logging.getLogger(__name__)
@@ -38,7 +39,7 @@ class AvatarControl(Protocol):
 
     store: JobStore
 
-    def health(self) -> dict[str, Any]: ...
+    def health(self) -> Health: ...
 
     def cancel(self, job_id: str, reason: str) -> JobRecord | None: ...
 
@@ -50,42 +51,8 @@ class AvatarControl(Protocol):
         ...
 
 
-class JobView(BaseModel):
-    job_id: str
-    state: str
-    seq: int
-    arrival: int
-    queue_position: int | None = Field(None, description="0 = running, 1 = next, … (None once finished)")
-    received_at: float
-    updated_at: float
-    result_acknowledged: bool
-    summary: dict[str, Any]
-
-
-class EventView(BaseModel):
-    seq: int
-    t: float
-    state: str
-    kind: str
-    data: dict[str, Any]
-
-
-class Health(BaseModel):
-    status: str
-    site: str
-    uptime_s: float
-    queue: list[str]
-    running: str | None
-    peer: dict[str, Any]
-    farm: dict[str, Any]
-    link: dict[str, Any]
-    threads: dict[str, Any] = Field(default_factory=dict)
-    """The supervised threads (alive, restarts, last error) and ``failure``: why the station stopped
-    itself, if it did (then ``status`` is ``failed``)."""
-
-
 class CancelRequest(BaseModel):
-    reason: str = Field("cancelled over HTTP", max_length=500)
+    reason: Annotated[str, Field(max_length=500)] = "cancelled over HTTP"
 
 
 def _positions(store: JobStore) -> dict[str, int]:
@@ -103,6 +70,7 @@ def _view(rec: JobRecord, positions: dict[str, int]) -> JobView:
         updated_at=rec.updated_at,
         result_acknowledged=rec.result_acked,
         summary=rec.summary,
+        unreadable=sorted(rec.summary.unreadable),
     )
 
 
@@ -116,7 +84,7 @@ def create_app(control: AvatarControl, token: str = "") -> FastAPI:
     jobs = APIRouter(prefix="/jobs", tags=["jobs"])
 
     @app.get("/health", response_model=Health, tags=["service"])
-    def health() -> dict[str, Any]:
+    def health() -> Health:
         return control.health()
 
     @app.get("/metrics", tags=["service"], response_class=Response)

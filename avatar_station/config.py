@@ -128,7 +128,7 @@ class PipelineSettings(BaseModel):
     """Upper limit on deployments per job (a job may ask for fewer)."""
     replan_world: WorldName = "true"
     replan_learn_goal: bool = Field(
-        True, validation_alias=AliasChoices("replan_learn_goal", "replan_goal_learning")
+        default=True, validation_alias=AliasChoices("replan_learn_goal", "replan_goal_learning")
     )
     """Whether re-planning learns the goal too (with a learner that can). ``replan_goal_learning``, its
     name before the learning settings had one set of names, is still read."""

@@ -24,7 +24,6 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from typing import Any
 
 from avatar_station.api import create_app
 from avatar_station.config import AvatarConfig
@@ -37,6 +36,7 @@ from avatar_station.store import JobRecord, JobStore
 from common import keys
 from common.custody import Outbox
 from common.messages import JobAck, JobCancel, JobResult, JobState, JobStatus, ResultAck, WorldState
+from common.records import FarmView, Health, JobSummary, LinkView, PeerView, Timings
 from common.station import Refusal, Station
 from common.transport import Received
 
@@ -135,16 +135,16 @@ class AvatarDaemon(Station):
             self._reject(parsed, item)
             return
         req = parsed.request
-        summary = {
-            "object_kind": req.object_kind,
-            "object_pose_demo": [float(v) for v in req.object_pose],
-            "task": req.task.model_dump(mode="json"),
-            "grasp": req.grasp.model_dump(mode="json"),
-            "n_basis": req.dmp.n_basis,
-            "created_at": req.created_at,
-            "request_bytes": item.size,
-            "timings": {"received_at": self.clock()},
-        }
+        summary = JobSummary(
+            object_kind=req.object_kind,
+            object_pose_demo=[float(v) for v in req.object_pose],
+            task=req.task,
+            grasp=req.grasp,
+            n_basis=req.dmp.n_basis,
+            created_at=req.created_at,
+            request_bytes=item.size,
+            timings=Timings(received_at=self.clock()),
+        )
         rec, created = self.store.add_job(parsed.job_id, item.payload, summary)
         with self._lock:
             self.counters["accepted" if created else "duplicates"] += 1
@@ -170,12 +170,12 @@ class AvatarDaemon(Station):
         rec, _ = self.store.add_job(
             rej.job_id,
             None,
-            {
-                "error": error,
-                "reason": rej.reason,
-                "request_bytes": item.size,
-                "timings": {"received_at": self.clock()},
-            },
+            JobSummary(
+                error=error,
+                reason=rej.reason,
+                request_bytes=item.size,
+                timings=Timings(received_at=self.clock()),
+            ),
             state=JobState.REJECTED,
         )
         self._publish(keys.job_ack(rec.job_id), JobAck(job_id=rec.job_id))
@@ -207,11 +207,11 @@ class AvatarDaemon(Station):
             JobStatus(
                 job_id=rec.job_id,
                 seq=rec.seq,
-                state=JobState(rec.state),
-                update_count=int(s.get("updates", 0)),
-                best_cost=s.get("best_cost"),
-                fingers=s.get("fingers"),
-                error=_clip(s.get("error")),
+                state=rec.state,
+                update_count=s.updates,
+                best_cost=s.best_cost,
+                fingers=s.fingers,
+                error=_clip(s.error),
             ),
         )
         if rec.state.final:
@@ -226,12 +226,12 @@ class AvatarDaemon(Station):
             job_id=rec.job_id,
             seq=rec.seq,
             state=rec.state,
-            success=bool(s.get("success", False)),
-            lifted=bool(s.get("lifted", False)),
-            fingers=s.get("fingers"),
-            update_count=int(s.get("updates", 0)),
-            best_cost=s.get("best_cost"),
-            error=_clip(s.get("error")),
+            success=s.success,
+            lifted=s.lifted,
+            fingers=s.fingers,
+            update_count=s.updates,
+            best_cost=s.best_cost,
+            error=_clip(s.error),
         )
 
     # ------------------------------------------------------------------ control (API)
@@ -251,27 +251,28 @@ class AvatarDaemon(Station):
         """A PNG strip of ``job_id``'s last planned grasp (:class:`~avatar_station.render.JobRenderer`)."""
         return self.renderer.render(job_id)
 
-    def health(self) -> dict[str, Any]:
+    def health(self) -> Health:
         now = self.clock()
         unfinished = [r.job_id for r in self.store.unfinished()]
         running = self.pipeline.running if self.pipeline else None
         with self._lock:
-            peer = self.peer.as_dict(now)
-        return {
-            "status": self.status,
-            "site": self.config.site,
-            "uptime_s": now - self.started_at,
-            "queue": [j for j in unfinished if j != running],
-            "running": running,
-            "peer": peer,
-            "farm": self.pipeline.farm_health() if self.pipeline else {},
-            "link": {
-                "expected_delay_s": self.config.expected_delay,
-                "counters": dict(self.counters),
-                "rejections_by_reason": dict(self.rejections_by_reason),
-            },
-            "threads": self.threads(),
-        }
+            peer = PeerView.model_validate(self.peer.as_dict(now))
+            link = LinkView(
+                expected_delay_s=self.config.expected_delay,
+                counters=dict(self.counters),
+                rejections_by_reason=dict(self.rejections_by_reason),
+            )
+        return Health(
+            status=self.status,
+            site=self.config.site,
+            uptime_s=now - self.started_at,
+            queue=[j for j in unfinished if j != running],
+            running=running,
+            peer=peer,
+            farm=self.pipeline.farm_health() if self.pipeline else FarmView(),
+            link=link,
+            threads=self.threads(),
+        )
 
     def metrics(self) -> str:
         with self._lock:

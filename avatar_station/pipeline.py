@@ -39,6 +39,17 @@ from avatar_station.store import JobRecord, JobStore
 from common import codec
 from common.dmp import Dmp
 from common.messages import JobRequest
+from common.records import (
+    Attempt,
+    DeploymentFailed,
+    DeploymentOutcome,
+    FarmView,
+    LearningUpdate,
+    Record,
+    Resumed,
+    SafetyCheck,
+    Timings,
+)
 from common.sim import LIFT_SUCCESS
 from common.vocabulary import JobState
 
@@ -108,13 +119,13 @@ class Pipeline:
         if self.evaluator is not None:
             self.evaluator.close()
 
-    def farm_health(self) -> dict[str, Any]:
+    def farm_health(self) -> FarmView:
         if self.evaluator is None:
-            return {}
+            return FarmView()
         try:
-            return self.evaluator.health().to_plain()
+            return FarmView.model_validate(self.evaluator.health().to_plain())
         except Exception as exc:  # health must never break the API
-            return {"ok": False, "error": str(exc)}
+            return FarmView(ok=False, error=str(exc))
 
     def stats(self) -> dict[str, float]:
         with self._lock:
@@ -154,15 +165,15 @@ class Pipeline:
         *,
         state: JobState | None = None,
         kind: str = "state",
-        event: dict[str, Any] | None = None,
+        event: Record | None = None,
         **summary: Any,
     ) -> JobRecord:
         rec = self.store.update(job_id, state=state, kind=kind, event=event, **summary)
         self.notify(rec)
         return rec
 
-    def _timings(self, rec: JobRecord, **marks: float) -> dict[str, float]:
-        return {**rec.summary.get("timings", {}), **marks}
+    def _timings(self, rec: JobRecord, **marks: float) -> Timings:
+        return rec.summary.timings.model_copy(update=marks)
 
     def _run(self, rec: JobRecord) -> None:
         job_id = rec.job_id
@@ -175,28 +186,28 @@ class Pipeline:
         s = rec.summary
         setup = GraspSetup(
             target=request.object_kind,
-            hand_start=np.asarray(s["hand_start"]),
+            hand_start=np.asarray(s.hand_start),
             demo_object_pose=np.asarray(request.object_pose),
-            perceived_pose=np.asarray(s["perceived_pose"]),
+            perceived_pose=np.asarray(s.perceived_pose),
             timing=timing,
-            true_pose=None if s.get("true_pose") is None else np.asarray(s["true_pose"]),
+            true_pose=None if s.true_pose is None else np.asarray(s.true_pose),
             uncertainty=PerceptionUncertainty(position=self.world.uncertainty),
         )
         max_attempts = min(request.task.max_attempts, self.settings.max_attempts)
-        attempts: list[dict[str, Any]] = list(s.get("attempts", []))
+        attempts: list[Attempt] = list(s.attempts)
         while len(attempts) < max_attempts:
             a = len(attempts)
             plan = self._plan(rec, request, received, setup, a, attempts)
-            record: dict[str, Any] = {
-                "attempt": a,
-                "world": plan.world,
-                "updates": plan.updates,
-                "succeeded_in_simulation": plan.succeeded,
-                "best_cost": float(plan.result.history[-1].best_cost) if plan.result.history else None,
-                "goal": _floats(plan.policy_dmp.goal),
-                "rollouts": sum(len(h.rollout_costs) + 1 for h in plan.result.history),
-                "costs": [float(h.mean_cost) for h in plan.result.history],
-            }
+            record = Attempt(
+                attempt=a,
+                world=plan.world,
+                updates=plan.updates,
+                succeeded_in_simulation=plan.succeeded,
+                best_cost=float(plan.result.history[-1].best_cost) if plan.result.history else None,
+                goal=_floats(plan.policy_dmp.goal),
+                rollouts=sum(len(h.rollout_costs) + 1 for h in plan.result.history),
+                costs=[float(h.mean_cost) for h in plan.result.history],
+            )
             self.store.put_artifact(job_id, f"policy-{a}", _dmp_json(plan.policy_dmp))
             timings = self._timings(self.store.get(job_id) or rec, plan_ready_at=self.clock())
             if not plan.succeeded:
@@ -211,7 +222,7 @@ class Pipeline:
                 )
                 return
             report = check_deployment(plan.trajectory, plan.dmp.dt, timing)
-            record["safety"] = report.as_dict()
+            record = record.model_copy(update={"safety": SafetyCheck.model_validate(report.as_dict())})
             if not report.ok:
                 attempts.append(record)
                 self._finish(
@@ -228,12 +239,13 @@ class Pipeline:
             outcome = self.robot.execute(plan.trajectory, plan.dmp.dt, timing, request.object_kind)
             with self._lock:
                 self._stats["deployments_total"] += 1
-            record["deployment"] = {
-                "success": outcome.success,
-                "fingers": outcome.fingers,
-                "lift": outcome.lift,
-                "max_table_force": outcome.max_table_force,
-            }
+            deployed = DeploymentOutcome(
+                success=outcome.success,
+                fingers=outcome.fingers,
+                lift=outcome.lift,
+                max_table_force=outcome.max_table_force,
+            )
+            record = record.model_copy(update={"deployment": deployed})
             attempts.append(record)
             timings = self._timings(rec, deployed_at=self.clock())
             self.store.clear_checkpoint(job_id)
@@ -262,7 +274,7 @@ class Pipeline:
                 timings=timings,
                 fingers=outcome.fingers,
                 lift=outcome.lift,
-                event={"attempt": a, "fingers": outcome.fingers, "lift": outcome.lift},
+                event=DeploymentFailed(attempt=a, fingers=outcome.fingers, lift=outcome.lift),
             )
         self._finish(
             job_id,
@@ -276,7 +288,7 @@ class Pipeline:
         # The (simulated) world's part of the job happens again on a resumed job: it is deterministic,
         # and a restarted avatar's world must be the one the job was planned against.
         self.robot.begin_job(request.object_kind, request.object_pose)
-        if "perceived_pose" in rec.summary:
+        if rec.summary.perceived_pose is not None:
             return rec
         perceived = self.robot.perceive(request.object_kind)
         true = self.robot.true_pose(request.object_kind)
@@ -307,7 +319,7 @@ class Pipeline:
         received: Dmp,
         setup: GraspSetup,
         attempt: int,
-        attempts: list[dict[str, Any]],
+        attempts: list[Attempt],
     ) -> GraspPlan:
         job_id = rec.job_id
         if attempt == 0:
@@ -328,12 +340,12 @@ class Pipeline:
         state = checkpoint["loop"] if checkpoint and checkpoint.get("attempt") == attempt else None
         if state is not None:
             log.info("job %s: resuming attempt %d after update %s", job_id, attempt, state.get("update"))
-            self._change(job_id, kind="resumed", event={"attempt": attempt, "update": state.get("update")})
+            self._change(job_id, kind="resumed", event=Resumed(attempt=attempt, update=state.get("update")))
         before = {
-            "updates": sum(int(a["updates"]) for a in attempts),
-            "rollouts": sum(int(a["rollouts"]) for a in attempts),
-            "costs": [c for a in attempts for c in a["costs"]],
-            "best_cost": min((a["best_cost"] for a in attempts if a["best_cost"] is not None), default=None),
+            "updates": sum(a.updates for a in attempts),
+            "rollouts": sum(a.rollouts for a in attempts),
+            "costs": [c for a in attempts for c in a.costs],
+            "best_cost": min((a.best_cost for a in attempts if a.best_cost is not None), default=None),
         }
         progress = self._progress(job_id, attempt, learning.world, before)
         return learn_grasp(
@@ -369,18 +381,18 @@ class Pipeline:
                 state=JobState.SIMULATING if report.update == 0 else JobState.LEARNING,
                 kind="update",
                 checkpoint={"attempt": attempt, "world": world, "loop": loop.state()},
-                event={
-                    "attempt": attempt,
-                    "world": world,
-                    "update": report.update,
-                    "rollout_costs": [float(c) for c in report.rollout_costs],
-                    "best_cost": float(report.best_cost),
-                    "mean_cost": float(report.mean_cost),
-                    "fingers": report.fingers,
-                    "success": bool(report.success),
-                    "gamma": float(report.gamma),
-                    "wall_time": float(report.wall_time),
-                },
+                event=LearningUpdate(
+                    attempt=attempt,
+                    world=world,
+                    update=report.update,
+                    rollout_costs=[float(c) for c in report.rollout_costs],
+                    best_cost=float(report.best_cost),
+                    mean_cost=float(report.mean_cost),
+                    fingers=report.fingers,
+                    success=bool(report.success),
+                    gamma=float(report.gamma),
+                    wall_time=float(report.wall_time),
+                ),
                 updates=before["updates"] + report.update,
                 rollouts=before["rollouts"] + sum(len(h.rollout_costs) + 1 for h in history),
                 best_cost=best,
@@ -400,8 +412,8 @@ class Pipeline:
         self,
         job_id: str,
         state: JobState,
-        attempts: list[dict[str, Any]],
-        timings: dict[str, float],
+        attempts: list[Attempt],
+        timings: Timings,
         **summary: Any,
     ) -> None:
         self.store.clear_checkpoint(job_id)
@@ -409,6 +421,6 @@ class Pipeline:
             job_id,
             state=state,
             attempts=attempts,
-            timings={**timings, "finished_at": self.clock()},
+            timings=timings.model_copy(update={"finished_at": self.clock()}),
             **summary,
         )

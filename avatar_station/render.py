@@ -87,7 +87,7 @@ def job_render_input(store: JobStore, job_id: str, scene: str) -> RenderInput:
     rec = store.get(job_id)
     if rec is None:
         raise KeyError(job_id)
-    attempts = list(rec.summary.get("attempts", []))
+    attempts = rec.summary.attempts
     policy, attempt = None, -1
     for a in range(len(attempts), -1, -1):  # the newest stored policy (one may be stored just now)
         policy = store.artifact(job_id, f"policy-{a}")
@@ -98,8 +98,8 @@ def job_render_input(store: JobStore, job_id: str, scene: str) -> RenderInput:
     if policy is None or data is None:
         raise NoTrajectory(f"job {job_id} has no planned trajectory yet (state {rec.state})")
     request = codec.decode(data, expect=JobRequest, max_size=max(len(data), 1))
-    pose = rec.summary.get("true_pose") or rec.summary.get("perceived_pose") or list(request.object_pose)
-    deployed = attempt < len(attempts) and "deployment" in attempts[attempt]
+    pose = rec.summary.true_pose or rec.summary.perceived_pose or list(request.object_pose)
+    deployed = attempt < len(attempts) and attempts[attempt].deployment is not None
     return RenderInput(
         target=request.object_kind,
         scene=scene,

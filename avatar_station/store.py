@@ -5,7 +5,9 @@ avatar killed at any moment restarts with everything it ever announced. Three ki
 
 - ``jobs``: one per job id, in arrival order; the request exactly as it crossed the link (bytes), the
   current state, a per-job sequence number (bumped on every change, it orders the downlink's snapshots),
-  a JSON ``summary`` (updates, costs, fingers, timings, error, result…) the HTTP API serves as is.
+  the job's ``summary`` (updates, costs, fingers, timings, attempts, error, result…), a
+  :class:`common.records.JobSummary` kept as JSON (only the fields written, and any this build does not
+  know, so another build's fields survive).
 - ``events``: the job's history, one row per change, with the sequence number it produced.
 - ``checkpoints``: the learning loop's serialised state after its last completed update, so a restarted
   avatar resumes instead of starting over.
@@ -16,6 +18,10 @@ Rejected messages that carry no usable job id are kept in ``rejections`` so bad 
 
 The store is shared by the daemon's threads (Zenoh intake, the pipeline worker, the HTTP server): one
 connection guarded by a lock, each public call one transaction.
+
+The file carries its schema version (:data:`SCHEMA_VERSION`, ``common.sqlite``): a store of an older
+version (or one made before versions were recorded) is migrated when it is opened; one of a newer version
+is refused with ``common.sqlite.StoreVersionError`` naming the file and both versions.
 """
 
 from __future__ import annotations
@@ -30,10 +36,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from common.sqlite import open_sqlite
+from pydantic import BaseModel, ValidationError
+
+from common.records import JobSummary
+from common.sqlite import Migration, create_tables, open_store
 from common.vocabulary import ACTIVE_STATES, FINAL_STATES, JobState
 
-_SCHEMA = """
+_SCHEMA_1 = """
 CREATE TABLE IF NOT EXISTS jobs (
     job_id      TEXT PRIMARY KEY,
     arrival     INTEGER NOT NULL,
@@ -79,6 +88,12 @@ CREATE TABLE IF NOT EXISTS rejections (
 """
 
 
+MIGRATIONS: tuple[Migration, ...] = (create_tables(_SCHEMA_1),)
+"""Migration ``i`` takes a store from schema version ``i`` to ``i + 1`` (``common.sqlite``); 0 is the first
+version's tables, which stores made before versions were recorded already have."""
+SCHEMA_VERSION = len(MIGRATIONS)
+
+
 class StoreError(RuntimeError):
     """A store operation that cannot be done (unknown job, a state that does not exist)."""
 
@@ -93,7 +108,7 @@ class JobRecord:
     seq: int
     received_at: float
     updated_at: float
-    summary: dict[str, Any] = field(default_factory=dict)
+    summary: JobSummary = field(default_factory=JobSummary)
     result_acked: bool = False
 
     @property
@@ -118,8 +133,7 @@ class JobStore:
         self.path = Path(path)
         self._clock = clock
         self._lock = threading.RLock()
-        self._db = open_sqlite(self.path)
-        self._db.executescript(_SCHEMA)
+        self._db = open_store(self.path, MIGRATIONS, what="avatar job store")  # StoreVersionError
         self._closed = False
 
     # ------------------------------------------------------------------ lifecycle
@@ -153,19 +167,21 @@ class JobStore:
         self,
         job_id: str,
         request: bytes | None,
-        summary: Mapping[str, Any],
+        summary: JobSummary | Mapping[str, Any],
         *,
         state: JobState | str = JobState.RECEIVED,
     ) -> tuple[JobRecord, bool]:
-        """Insert a new job; if the id is known, return the stored one. ``(record, created)``."""
+        """Insert a new job; if the id is known, return the stored one. ``(record, created)``.
+        ``summary``: a :class:`JobSummary` or its fields."""
         state = _check_state(state)
+        first = summary if isinstance(summary, JobSummary) else _summary_patch(summary)
+        data = json.dumps(first.stored(), allow_nan=False)
         now = float(self._clock())
         with self._tx() as db:
             row = db.execute("SELECT * FROM jobs WHERE job_id = ?", (job_id,)).fetchone()
             if row is not None:
                 return _record(row), False
             arrival = db.execute("SELECT COALESCE(MAX(arrival), 0) + 1 FROM jobs").fetchone()[0]
-            data = json.dumps(dict(summary), allow_nan=False)
             db.execute(
                 "INSERT INTO jobs (job_id, arrival, state, seq, received_at, updated_at, request, summary)"
                 " VALUES (?, ?, ?, 1, ?, ?, ?, ?)",
@@ -183,29 +199,33 @@ class JobStore:
         *,
         state: JobState | str | None = None,
         kind: str = "state",
-        event: Mapping[str, Any] | None = None,
+        event: BaseModel | Mapping[str, Any] | None = None,
         checkpoint: Mapping[str, Any] | None = None,
         **summary: Any,
     ) -> JobRecord:
-        """Change a job: merge ``summary`` fields, optionally move it to ``state``, bump its sequence
-        number, append one event (``kind``, ``event`` or the changed fields) and, if given, replace its
-        checkpoint. One transaction: a crash leaves either all of it or none."""
+        """Change a job: set ``summary`` fields (:class:`JobSummary`'s; ``StoreError`` for a name it does
+        not have or a value that does not fit), optionally move it to ``state``, bump its sequence number,
+        append one event (``kind``, ``event`` or the changed fields) and, if given, replace its checkpoint.
+        One transaction: a crash leaves either all of it or none."""
         if state is not None:
             state = _check_state(state)
+        changes = _summary_patch(summary).stored()
+        if isinstance(event, BaseModel):
+            event = event.model_dump(mode="json")
         now = float(self._clock())
         with self._tx() as db:
             row = db.execute("SELECT * FROM jobs WHERE job_id = ?", (job_id,)).fetchone()
             if row is None:
                 raise StoreError(f"unknown job {job_id!r}")
             current = _record(row)
-            merged = {**current.summary, **summary}
+            merged = {**json.loads(row[7]), **changes}  # as stored: fields this build cannot read stay
             new_state = current.state if state is None else state
             seq = current.seq + 1
             db.execute(
                 "UPDATE jobs SET state = ?, seq = ?, updated_at = ?, summary = ? WHERE job_id = ?",
                 (new_state, seq, now, json.dumps(merged, allow_nan=False), job_id),
             )
-            payload = dict(event) if event is not None else dict(summary)
+            payload = dict(event) if event is not None else dict(changes)
             if state is not None:
                 payload.setdefault("state", state)
             db.execute(
@@ -344,6 +364,18 @@ def _check_state(state: JobState | str) -> JobState:
         raise StoreError(f"unknown job state {state!r} (known: {known})") from None
 
 
+def _summary_patch(fields: Mapping[str, Any]) -> JobSummary:
+    """``fields`` as a :class:`JobSummary` holding just them, or ``StoreError``: a name the summary does not
+    have (a misspelt field would otherwise be stored as an unknown one) or a value that does not fit."""
+    unknown = sorted(set(fields) - set(JobSummary.model_fields))
+    if unknown:
+        raise StoreError(f"not job summary fields: {', '.join(unknown)}")
+    try:
+        return JobSummary.model_validate(dict(fields))
+    except ValidationError as exc:
+        raise StoreError(f"bad job summary fields: {exc}") from exc
+
+
 def _record(row: tuple[Any, ...]) -> JobRecord:
     job_id, arrival, state, seq, received_at, updated_at, _request, summary, acked = row
     return JobRecord(
@@ -353,6 +385,6 @@ def _record(row: tuple[Any, ...]) -> JobRecord:
         seq=seq,
         received_at=received_at,
         updated_at=updated_at,
-        summary=json.loads(summary),
+        summary=JobSummary.from_stored(json.loads(summary), what=f"job {job_id}"),
         result_acked=bool(acked),
     )

@@ -207,7 +207,11 @@ def run_daemon(
     configure_logging(str(args.log_level or getattr(config, "log_level", "INFO")))
     stop = threading.Event()
     install_signal_handlers(stop)
-    daemon = make(config)
+    try:
+        daemon = make(config)  # opens the station's store: a store of a newer build is refused here
+    except Exception as exc:
+        log.error("%s could not start: %s", prog, exc)
+        return 1
     try:
         daemon.start()
     except Exception as exc:

@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
+from common.records import JobSummary
 from common.vocabulary import DEFAULT_LEARNER, DEFAULT_SCENE, LEARNERS, OBJECT_KINDS, SCENE_KINDS
 from common.zenoh_config import free_loopback_endpoint
 from netem.scenario import load_scenario, scenario_names
@@ -465,8 +466,8 @@ def build_report(
     t0: float,
     exit_codes: dict[str, int | None],
 ) -> dict[str, Any]:
-    s = avatar_job.get("summary", {})
-    timings = s.get("timings", {})
+    s = JobSummary.from_stored(avatar_job.get("summary") or {}, what=f"job {job_id} at the avatar")
+    timings = s.timings
     result = job.get("result") or {}
 
     def rel(t: float | None) -> float | None:
@@ -483,20 +484,20 @@ def build_report(
         "seed": opts.seed,
         "job_id": job_id,
         "status": result.get("state", job.get("state")),
-        "dmp_only_success": s.get("dmp_only_success"),
-        "updates": int(s.get("updates", 0)),
-        "rollouts": int(s.get("rollouts", 0)),
-        "attempts": len(s.get("attempts", [])),
-        "final_cost": s.get("final_cost"),
-        "fingers": s.get("fingers"),
-        "lifted": bool(s.get("lifted", False)),
-        "error": s.get("error"),
+        "dmp_only_success": s.dmp_only_success,
+        "updates": s.updates,
+        "rollouts": s.rollouts,
+        "attempts": len(s.attempts),
+        "final_cost": s.final_cost,
+        "fingers": s.fingers,
+        "lifted": s.lifted,
+        "error": s.error,
         "one_way_delay_s": up.get("mean"),
         "timeline": {
             "demo_sent": rel(job.get("sent_at")),
-            "received_at_avatar": rel(timings.get("received_at")),
-            "plan_ready": rel(timings.get("plan_ready_at")),
-            "deployed": rel(timings.get("deployed_at")),
+            "received_at_avatar": rel(timings.received_at),
+            "plan_ready": rel(timings.plan_ready_at),
+            "deployed": rel(timings.deployed_at),
             "result_at_input": rel(job.get("result_received_at")),
         },
         "input_view": [

@@ -5,6 +5,10 @@ delayed view of each job is kept as it arrives from the downlink.
   how often it was sent; the freshest status snapshot (highest ``seq``) and the final result.
 - ``views``: every status snapshot that advanced the view, with the local time it arrived: the operator's
   delayed timeline of the job.
+
+The file carries its schema version (:data:`SCHEMA_VERSION`, ``common.sqlite``): an older book (or one
+made before versions were recorded) is migrated when it is opened; one of a newer version is refused with
+``common.sqlite.StoreVersionError`` naming the file and both versions.
 """
 
 from __future__ import annotations
@@ -17,10 +21,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from common.sqlite import open_sqlite
+from common.sqlite import Migration, create_tables, open_store
 from common.vocabulary import CustodyState
 
-_SCHEMA = """
+_SCHEMA_1 = """
 CREATE TABLE IF NOT EXISTS jobs (
     job_id     TEXT PRIMARY KEY,
     n          INTEGER NOT NULL,
@@ -46,6 +50,12 @@ CREATE TABLE IF NOT EXISTS views (
 );
 CREATE INDEX IF NOT EXISTS views_job ON views(job_id, id);
 """
+
+
+MIGRATIONS: tuple[Migration, ...] = (create_tables(_SCHEMA_1),)
+"""Migration ``i`` takes the job book from schema version ``i`` to ``i + 1`` (``common.sqlite``); 0 is the
+first version's tables, which books made before versions were recorded already have."""
+SCHEMA_VERSION = len(MIGRATIONS)
 
 
 @dataclass(frozen=True)
@@ -79,8 +89,7 @@ class InputStore:
         self.path = Path(path)
         self._clock = clock
         self._lock = threading.RLock()
-        self._db = open_sqlite(self.path)
-        self._db.executescript(_SCHEMA)
+        self._db = open_store(self.path, MIGRATIONS, what="input job book")  # StoreVersionError
 
     def close(self) -> None:
         with self._lock:

@@ -683,7 +683,7 @@ class Avatar:
             if known:
                 assert self.snapshot(key_id) == before, "a bad copy changed a known job"
             else:
-                assert rec.state == "rejected" and rec.summary["reason"] == reason
+                assert rec.state == "rejected" and rec.summary.reason == reason
                 assert store.request(key_id) is None
         else:
             assert key_id is not None and rec is not None, "a job request was neither stored nor rejected"

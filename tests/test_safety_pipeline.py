@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -92,18 +91,16 @@ def test_random_policies_never_deploy_outside_the_envelope(tmp_path: Path) -> No
         if not independently_safe(reach, dt, timing, limits)
     ]
     assert unsafe == [], "every deployed trajectory lies inside the envelope"
-    rejected: list[dict[str, Any]] = [
-        j.summary for j in jobs if "safety envelope" in str(j.summary.get("error"))
-    ]
+    rejected = [j.summary for j in jobs if "safety envelope" in str(j.summary.error)]
     assert rejected, "some random policies were stopped by the envelope"
     for s in rejected:
-        record = s["attempts"][-1]
-        assert record["safety"]["ok"] is False and record["safety"]["violations"]
-        assert "deployment" not in record  # it never reached the robot
+        record = s.attempts[-1]
+        assert record.safety is not None and record.safety.ok is False and record.safety.violations
+        assert record.deployment is None  # it never reached the robot
     states = {j.state for j in jobs}
     assert states <= {"succeeded", "failed"} and len(jobs) == n
     print(
         f"\n{n} random policies: {len(robot.executed)} deployed (all inside the envelope), "
         f"{len(rejected)} stopped by the envelope, "
-        f"{sum('no successful grasp' in str(j.summary.get('error')) for j in jobs)} failed in simulation"
+        f"{sum('no successful grasp' in str(j.summary.error) for j in jobs)} failed in simulation"
     )

@@ -13,21 +13,21 @@ from avatar_station.store import JobStore, StoreError
 
 def test_add_is_idempotent_by_job_id(tmp_path: Path) -> None:
     with JobStore(tmp_path / "jobs.sqlite") as store:
-        rec, created = store.add_job("a", b"req-a", {"object": "box"})
+        rec, created = store.add_job("a", b"req-a", {"object_kind": "box"})
         assert created and rec.state == "received" and rec.seq == 1 and rec.arrival == 1
-        again, created_again = store.add_job("a", b"other", {"object": "cylinder"})
+        again, created_again = store.add_job("a", b"other", {"object_kind": "cylinder"})
         assert not created_again
-        assert again.summary == {"object": "box"}
+        assert again.summary.object_kind == "box" and again.summary.stored() == {"object_kind": "box"}
         assert store.request("a") == b"req-a"
 
 
 def test_update_bumps_sequence_merges_summary_and_logs_events(tmp_path: Path) -> None:
     with JobStore(tmp_path / "jobs.sqlite") as store:
-        store.add_job("a", None, {"object": "box"})
+        store.add_job("a", None, {"object_kind": "box"})
         r1 = store.update("a", state="planning")
         r2 = store.update("a", state="learning", kind="update", event={"update": 1, "cost": 0.4}, updates=1)
         assert (r1.seq, r2.seq) == (2, 3)
-        assert r2.summary == {"object": "box", "updates": 1}
+        assert r2.summary.stored() == {"object_kind": "box", "updates": 1}
         events = store.events("a")
         assert [e.seq for e in events] == [1, 2, 3]
         assert [e.kind for e in events] == ["state", "state", "update"]
@@ -54,12 +54,12 @@ def test_queue_order_and_terminal_states(tmp_path: Path) -> None:
 def test_survives_reopen_and_uses_wal(tmp_path: Path) -> None:
     path = tmp_path / "jobs.sqlite"
     with JobStore(path) as store:
-        store.add_job("a", b"x", {"k": 1})
+        store.add_job("a", b"x", {"n_basis": 1})
         store.update("a", state="learning", updates=3)
         store.save_checkpoint("a", {"update": 3, "rng": {"state": [1, 2, 3]}})
     with JobStore(path) as store:
         rec = store.get("a")
-        assert rec is not None and rec.state == "learning" and rec.summary["updates"] == 3
+        assert rec is not None and rec.state == "learning" and rec.summary.updates == 3
         assert store.load_checkpoint("a") == {"update": 3, "rng": {"state": [1, 2, 3]}}
         store.clear_checkpoint("a")
         assert store.load_checkpoint("a") is None

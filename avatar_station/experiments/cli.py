@@ -258,7 +258,7 @@ def _run(
     )
     invocations = meta.setdefault("invocations", [])
     now = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
-    record = {"started": now, "seconds": 0.0, "runs": 0}
+    record: dict[str, Any] = {"started": now, "seconds": 0.0, "runs": 0}
     invocations.append(record)
     status = 0
     with Runner(args.workers, skip_unreachable=size.skip_unreachable) as runner:
