@@ -283,7 +283,8 @@ def test_an_input_book_from_before_versions_is_migrated_and_read(tmp_path: Path)
 
 def test_a_failed_migration_leaves_the_file_as_it_was(tmp_path: Path) -> None:
     path = tmp_path / "x.sqlite"
-    open_store(path, [create_tables("CREATE TABLE IF NOT EXISTS a (x INTEGER)")], what="test store").close()
+    with sqlite3.connect(path) as db:  # a file from before versions: version 0, no table yet
+        db.execute("CREATE TABLE b (z INTEGER)")
 
     def broken(db: sqlite3.Connection) -> None:
         db.execute("ALTER TABLE a ADD COLUMN y INTEGER")
@@ -292,9 +293,9 @@ def test_a_failed_migration_leaves_the_file_as_it_was(tmp_path: Path) -> None:
     steps = [create_tables("CREATE TABLE IF NOT EXISTS a (x INTEGER)"), broken]
     with pytest.raises(RuntimeError, match="power cut"):
         open_store(path, steps, what="test store")
-    assert _version(path) == 1
+    assert _version(path) == 0  # neither step stayed: not the table of the first, not the column
     with sqlite3.connect(path) as db:
-        assert [c[1] for c in db.execute("PRAGMA table_info(a)")] == ["x"]
+        assert [r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")] == ["b"]
     steps[1] = lambda db: db.execute("ALTER TABLE a ADD COLUMN y INTEGER")  # the fixed build
     open_store(path, steps, what="test store").close()
     assert _version(path) == 2
