@@ -1,16 +1,21 @@
 """The pipeline of one job (DESIGN §2, steps 4–8): perceive, decode, check, learn, guard, deploy, re-plan.
 
-1. **Perceive**: the robot interface reports where the object is now (``planning``). The perceived pose
-   (and, in simulation, the true one) is stored before anything uses it, so a restarted avatar plans
-   against the same world.
-2. **Decode and check**: the DMP is rolled out from the hand's pose with its goal moved with the object
-   and simulated on the farm (``simulating``: update 0 of the learning loop).
-3. **Learn** if that fails (``learning``): the learning loop on the farm in the attempt's world; every
-   update is checkpointed and published.
-4. **Guard**: the trajectory to deploy must pass the safety envelope.
-5. **Deploy** (``deploying``) on the robot. A failed deployment is not the end: the next attempt learns in
-   the re-plan world (by default ``true``, the paper's stand-in for learning on the robot), starting from
-   the policy that failed, until the job's attempts run out.
+:meth:`Pipeline._run` reads as these steps, one method each:
+
+1. **Perceive** (:meth:`~Pipeline._perceive`): the robot interface reports where the object is now
+   (``planning``). The perceived pose (and, in simulation, the true one) is stored before anything uses
+   it, so a restarted avatar plans against the same world.
+2. **Decode and check** (:meth:`~Pipeline._grasp_setup`, :meth:`~Pipeline._plan`): the DMP is rolled out
+   from the hand's pose with its goal moved with the object and simulated on the farm (``simulating``:
+   update 0 of the learning loop).
+3. **Learn** if that fails (``learning``, still :meth:`~Pipeline._plan`): the learning loop on the farm
+   in the attempt's world; every update is checkpointed and published. The plan is recorded as the job's
+   next attempt (:meth:`~Pipeline._record_plan`).
+4. **Guard** (:meth:`~Pipeline._guard`): the trajectory to deploy must pass the safety envelope.
+5. **Deploy** (``deploying``, :meth:`~Pipeline._deploy`) on the robot. A failed deployment is not the
+   end (:meth:`~Pipeline._replan`): the next attempt learns in the re-plan world (by default ``true``,
+   the paper's stand-in for learning on the robot), starting from the policy that failed, until the
+   job's attempts run out (:meth:`~Pipeline._finish`).
 
 Every change is written to the job store and then announced through ``notify`` (the daemon publishes it
 on the downlink). A job left unfinished by a crash resumes from its last completed update: the loop's
@@ -24,7 +29,7 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -34,7 +39,7 @@ from avatar_station.farm import Evaluator, FarmConfig, open_evaluator
 from avatar_station.grasp_task import GraspLearning, GraspPlan, GraspSetup, PerceptionUncertainty, learn_grasp
 from avatar_station.learning import LearningLoop, UpdateReport
 from avatar_station.robot import RobotInterface
-from avatar_station.safety import check_deployment
+from avatar_station.safety import SafetyReport, check_deployment
 from avatar_station.store import JobRecord, JobStore
 from common import codec
 from common.dmp import Dmp
@@ -50,7 +55,7 @@ from common.records import (
     SafetyCheck,
     Timings,
 )
-from common.sim import LIFT_SUCCESS
+from common.sim import LIFT_SUCCESS, GraspTiming
 from common.vocabulary import JobState
 
 log = logging.getLogger(__name__)
@@ -63,6 +68,21 @@ class _Stop(Exception):
         super().__init__(reason)
         self.reason = reason
         self.requeue = requeue
+
+
+@dataclass(frozen=True, eq=False)
+class _Job:
+    """A job being run: its id, its request as it arrived, the DMP it carries and its grasp timing."""
+
+    job_id: str
+    request: JobRequest
+    received: Dmp
+    timing: GraspTiming
+
+    @property
+    def target(self) -> str:
+        """The object to grasp (its kind)."""
+        return self.request.object_kind
 
 
 def _dmp_json(d: Dmp) -> dict[str, Any]:
@@ -118,6 +138,12 @@ class Pipeline:
     def close(self) -> None:
         if self.evaluator is not None:
             self.evaluator.close()
+
+    @property
+    def _farm(self) -> Evaluator:
+        if self.evaluator is None:
+            raise RuntimeError("the pipeline's farm is not open: call start() first")
+        return self.evaluator
 
     def farm_health(self) -> FarmView:
         if self.evaluator is None:
@@ -176,122 +202,68 @@ class Pipeline:
         return rec.summary.timings.model_copy(update=marks)
 
     def _run(self, rec: JobRecord) -> None:
-        job_id = rec.job_id
-        data = self.store.request(job_id)
-        assert data is not None, "an accepted job always has its request"
-        request = codec.decode(data, expect=JobRequest, max_size=max(len(data), 1))
-        received = request.dmp.to_dmp()
-        timing = request.grasp.to_sim()
-        rec = self._perceive(rec, request, received, timing)
-        s = rec.summary
-        setup = GraspSetup(
-            target=request.object_kind,
-            hand_start=np.asarray(s.hand_start),
-            demo_object_pose=np.asarray(request.object_pose),
-            perceived_pose=np.asarray(s.perceived_pose),
-            timing=timing,
-            true_pose=None if s.true_pose is None else np.asarray(s.true_pose),
-            uncertainty=PerceptionUncertainty(position=self.world.uncertainty),
-        )
-        max_attempts = min(request.task.max_attempts, self.settings.max_attempts)
-        attempts: list[Attempt] = list(s.attempts)
+        """Run one job to its end (module docstring). Every step stores what it did before the next one
+        starts, so a job interrupted anywhere resumes from the store."""
+        job = self._load(rec.job_id)
+        rec = self._perceive(rec, job)
+        setup = self._grasp_setup(rec, job)
+        attempts = list(rec.summary.attempts)
+        max_attempts = min(job.request.task.max_attempts, self.settings.max_attempts)
         while len(attempts) < max_attempts:
-            a = len(attempts)
-            plan = self._plan(rec, request, received, setup, a, attempts)
-            record = Attempt(
-                attempt=a,
-                world=plan.world,
-                updates=plan.updates,
-                succeeded_in_simulation=plan.succeeded,
-                best_cost=float(plan.result.history[-1].best_cost) if plan.result.history else None,
-                goal=_floats(plan.policy_dmp.goal),
-                rollouts=sum(len(h.rollout_costs) + 1 for h in plan.result.history),
-                costs=[float(h.mean_cost) for h in plan.result.history],
-            )
-            self.store.put_artifact(job_id, f"policy-{a}", _dmp_json(plan.policy_dmp))
-            timings = self._timings(self.store.get(job_id) or rec, plan_ready_at=self.clock())
+            plan = self._plan(job, setup, attempts)
+            attempt, timings = self._record_plan(job, plan, len(attempts))
             if not plan.succeeded:
-                attempts.append(record)
-                self._finish(
-                    job_id,
-                    JobState.FAILED,
-                    attempts,
-                    timings,
-                    error=f"no successful grasp in simulation within {plan.updates} updates "
-                    f"in the {plan.world} world",
-                )
+                n = plan.updates
+                error = f"no successful grasp in simulation within {n} updates in the {plan.world} world"
+                self._finish(job, JobState.FAILED, [*attempts, attempt], timings, error=error)
                 return
-            report = check_deployment(plan.trajectory, plan.dmp.dt, timing)
-            record = record.model_copy(update={"safety": SafetyCheck.model_validate(report.as_dict())})
-            if not report.ok:
-                attempts.append(record)
-                self._finish(
-                    job_id,
-                    JobState.FAILED,
-                    attempts,
-                    timings,
-                    error=f"the safety envelope rejected the trajectory: {report.reason}",
-                )
+            attempt, safety = self._guard(job, plan, attempt)
+            if not safety.ok:
+                error = f"the safety envelope rejected the trajectory: {safety.reason}"
+                self._finish(job, JobState.FAILED, [*attempts, attempt], timings, error=error)
                 return
-            rec = self._change(
-                job_id, state=JobState.DEPLOYING, attempts=[*attempts, record], timings=timings
-            )
-            outcome = self.robot.execute(plan.trajectory, plan.dmp.dt, timing, request.object_kind)
-            with self._lock:
-                self._stats["deployments_total"] += 1
-            deployed = DeploymentOutcome(
-                success=outcome.success,
-                fingers=outcome.fingers,
-                lift=outcome.lift,
-                max_table_force=outcome.max_table_force,
-            )
-            record = record.model_copy(update={"deployment": deployed})
-            attempts.append(record)
+            attempt, rec = self._deploy(job, plan, attempts, attempt, timings)
+            attempts.append(attempt)
             timings = self._timings(rec, deployed_at=self.clock())
-            self.store.clear_checkpoint(job_id)
-            if outcome.success:
+            self.store.clear_checkpoint(job.job_id)
+            deployed = attempt.deployment
+            assert deployed is not None, "a deployed attempt records its outcome"
+            if deployed.success:
+                lifted = deployed.lift >= LIFT_SUCCESS
                 self._finish(
-                    job_id,
+                    job,
                     JobState.SUCCEEDED,
                     attempts,
                     timings,
                     success=True,
-                    lifted=outcome.lift >= LIFT_SUCCESS,
-                    fingers=outcome.fingers,
-                    lift=outcome.lift,
+                    lifted=lifted,
+                    fingers=deployed.fingers,
+                    lift=deployed.lift,
                 )
                 return
-            log.info(
-                "job %s: deployment %d failed on the robot (%d fingers); re-planning",
-                job_id,
-                a + 1,
-                outcome.fingers,
-            )
-            rec = self._change(
-                job_id,
-                kind="deployment_failed",
-                attempts=attempts,
-                timings=timings,
-                fingers=outcome.fingers,
-                lift=outcome.lift,
-                event=DeploymentFailed(attempt=a, fingers=outcome.fingers, lift=outcome.lift),
-            )
-        self._finish(
-            job_id,
-            JobState.FAILED,
-            attempts,
-            self._timings(rec),
-            error=f"the grasp failed on the robot in all {max_attempts} attempt(s)",
-        )
+            rec = self._replan(job, attempts, timings)
+        error = f"the grasp failed on the robot in all {max_attempts} attempt(s)"
+        self._finish(job, JobState.FAILED, attempts, self._timings(rec), error=error)
 
-    def _perceive(self, rec: JobRecord, request: JobRequest, received: Dmp, timing: Any) -> JobRecord:
+    # ------------------------------------------------------------------ the steps of a job
+    def _load(self, job_id: str) -> _Job:
+        """The job's request as it arrived (accepted at intake, so it decodes)."""
+        data = self.store.request(job_id)
+        assert data is not None, "an accepted job always has its request"
+        request = codec.decode(data, expect=JobRequest, max_size=max(len(data), 1))
+        return _Job(job_id, request, request.dmp.to_dmp(), request.grasp.to_sim())
+
+    def _perceive(self, rec: JobRecord, job: _Job) -> JobRecord:
+        """Perceive: where the object and the hand are now, and whether the decoded DMP alone would grasp
+        (a dry run, where the robot can do one); stored (``planning``) before anything uses it."""
         # The (simulated) world's part of the job happens again on a resumed job: it is deterministic,
         # and a restarted avatar's world must be the one the job was planned against.
-        self.robot.begin_job(request.object_kind, request.object_pose)
+        request, received = job.request, job.received
+        self.robot.begin_job(job.target, request.object_pose)
         if rec.summary.perceived_pose is not None:
             return rec
-        perceived = self.robot.perceive(request.object_kind)
-        true = self.robot.true_pose(request.object_kind)
+        perceived = self.robot.perceive(job.target)
+        true = self.robot.true_pose(job.target)
         hand = self.robot.hand_pose()
         start, goal = received.retarget(request.object_pose, perceived, start=hand)
         decoded = replace(received, start=start, goal=goal)
@@ -299,7 +271,7 @@ class Pipeline:
         dry_run = getattr(self.robot, "dry_run", None)
         dmp_only = None
         if callable(dry_run):
-            dmp_only = bool(dry_run(reach, decoded.dt, timing, request.object_kind).success)
+            dmp_only = bool(dry_run(reach, decoded.dt, job.timing, job.target).success)
         now = self.clock()
         return self._change(
             rec.job_id,
@@ -312,26 +284,38 @@ class Pipeline:
             timings=self._timings(rec, planning_at=now),
         )
 
-    def _plan(
-        self,
-        rec: JobRecord,
-        request: JobRequest,
-        received: Dmp,
-        setup: GraspSetup,
-        attempt: int,
-        attempts: list[Attempt],
-    ) -> GraspPlan:
-        job_id = rec.job_id
+    def _grasp_setup(self, rec: JobRecord, job: _Job) -> GraspSetup:
+        """What decoding the DMP needs, from the stored perception: the hand's start, the object's pose at
+        demonstration time and now, the timing, and how uncertain the perception is."""
+        s = rec.summary
+        return GraspSetup(
+            target=job.target,
+            hand_start=np.asarray(s.hand_start),
+            demo_object_pose=np.asarray(job.request.object_pose),
+            perceived_pose=np.asarray(s.perceived_pose),
+            timing=job.timing,
+            true_pose=None if s.true_pose is None else np.asarray(s.true_pose),
+            uncertainty=PerceptionUncertainty(position=self.world.uncertainty),
+        )
+
+    def _plan(self, job: _Job, setup: GraspSetup, attempts: list[Attempt]) -> GraspPlan:
+        """Decode, check and learn (``simulating``, then ``learning``): the next attempt's plan on the farm.
+
+        The first attempt decodes the received DMP and learns as the job asks; a later one starts from the
+        policy that failed on the robot (already decoded) and learns in the re-plan world. A checkpoint of
+        this attempt (a restarted avatar) is resumed.
+        """
+        job_id, attempt = job.job_id, len(attempts)
         if attempt == 0:
-            base, plan_setup = received, setup
-            learning = GraspLearning.from_task(request.task)
+            base, plan_setup = job.received, setup
+            learning = GraspLearning.from_task(job.request.task)
         else:
             last = self.store.artifact(job_id, f"policy-{attempt - 1}")
             assert last is not None, "every finished attempt stores its policy"
             base = replace(Dmp.from_arrays(last), start=setup.hand_start)
             plan_setup = replace(setup, demo_object_pose=setup.perceived_pose)  # already decoded
             learning = GraspLearning.from_task(
-                request.task,
+                job.request.task,
                 world=self.settings.replan_world,
                 learn_goal=self.settings.replan_learn_goal,
                 max_updates=self.settings.replan_max_updates,
@@ -351,11 +335,74 @@ class Pipeline:
         return learn_grasp(
             base,
             plan_setup,
-            self.evaluator,
+            self._farm,
             learning,
-            seed=request.task.seed + 1000 * attempt,
+            seed=job.request.task.seed + 1000 * attempt,
             progress=progress,
             state=state,
+        )
+
+    def _record_plan(self, job: _Job, plan: GraspPlan, attempt: int) -> tuple[Attempt, Timings]:
+        """Record the attempt's plan: its summary, and its policy (the ``policy-<attempt>`` artifact the
+        next attempt and the renderer start from)."""
+        record = Attempt(
+            attempt=attempt,
+            world=plan.world,
+            updates=plan.updates,
+            succeeded_in_simulation=plan.succeeded,
+            best_cost=float(plan.result.history[-1].best_cost) if plan.result.history else None,
+            goal=_floats(plan.policy_dmp.goal),
+            rollouts=sum(len(h.rollout_costs) + 1 for h in plan.result.history),
+            costs=[float(h.mean_cost) for h in plan.result.history],
+        )
+        self.store.put_artifact(job.job_id, f"policy-{attempt}", _dmp_json(plan.policy_dmp))
+        rec = self.store.get(job.job_id)  # the learning updates have changed it
+        assert rec is not None, "a running job stays in the store"
+        return record, self._timings(rec, plan_ready_at=self.clock())
+
+    def _guard(self, job: _Job, plan: GraspPlan, attempt: Attempt) -> tuple[Attempt, SafetyReport]:
+        """Guard: the safety envelope's verdict on what the deployment would command, recorded."""
+        report = check_deployment(plan.trajectory, plan.dmp.dt, job.timing)
+        return attempt.model_copy(update={"safety": SafetyCheck.model_validate(report.as_dict())}), report
+
+    def _deploy(
+        self, job: _Job, plan: GraspPlan, attempts: list[Attempt], attempt: Attempt, timings: Timings
+    ) -> tuple[Attempt, JobRecord]:
+        """Deploy (``deploying``) the planned trajectory on the robot; the attempt with its outcome."""
+        rec = self._change(
+            job.job_id, state=JobState.DEPLOYING, attempts=[*attempts, attempt], timings=timings
+        )
+        outcome = self.robot.execute(plan.trajectory, plan.dmp.dt, job.timing, job.target)
+        with self._lock:
+            self._stats["deployments_total"] += 1
+        deployed = DeploymentOutcome(
+            success=outcome.success,
+            fingers=outcome.fingers,
+            lift=outcome.lift,
+            max_table_force=outcome.max_table_force,
+        )
+        return attempt.model_copy(update={"deployment": deployed}), rec
+
+    def _replan(self, job: _Job, attempts: list[Attempt], timings: Timings) -> JobRecord:
+        """Re-plan after a deployment that did not grasp: record the failure; the next attempt learns
+        from the policy that failed."""
+        last = attempts[-1]
+        deployed = last.deployment
+        assert deployed is not None, "only a deployed attempt is re-planned"
+        log.info(
+            "job %s: deployment %d failed on the robot (%d fingers); re-planning",
+            job.job_id,
+            last.attempt + 1,
+            deployed.fingers,
+        )
+        return self._change(
+            job.job_id,
+            kind="deployment_failed",
+            attempts=attempts,
+            timings=timings,
+            fingers=deployed.fingers,
+            lift=deployed.lift,
+            event=DeploymentFailed(attempt=last.attempt, fingers=deployed.fingers, lift=deployed.lift),
         )
 
     def _progress(
@@ -410,15 +457,16 @@ class Pipeline:
 
     def _finish(
         self,
-        job_id: str,
+        job: _Job,
         state: JobState,
         attempts: list[Attempt],
         timings: Timings,
         **summary: Any,
     ) -> None:
-        self.store.clear_checkpoint(job_id)
+        """The job's end: its final state, attempts and outcome, and no checkpoint left to resume."""
+        self.store.clear_checkpoint(job.job_id)
         self._change(
-            job_id,
+            job.job_id,
             state=state,
             attempts=attempts,
             timings=timings.model_copy(update={"finished_at": self.clock()}),
