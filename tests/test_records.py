@@ -296,7 +296,7 @@ def test_a_failed_migration_leaves_the_file_as_it_was(tmp_path: Path) -> None:
     assert _version(path) == 0  # neither step stayed: not the table of the first, not the column
     with sqlite3.connect(path) as db:
         assert [r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")] == ["b"]
-    steps[1] = lambda db: db.execute("ALTER TABLE a ADD COLUMN y INTEGER")  # the fixed build
+    steps[1] = create_tables("ALTER TABLE a ADD COLUMN y INTEGER")  # the fixed build
     open_store(path, steps, what="test store").close()
     assert _version(path) == 2
 
