@@ -14,10 +14,11 @@
     port = 8470
     token = ""                         # bearer token for state-changing endpoints
 
-    [farm]
+    [farm]                             # the robot farm (avatar_station.farm.config.FarmConfig)
     workers = 2                        # simulation workers (process backend: 0 simulates in this process)
     backend = "process"                # "process" (workers on this host) | "ray" (Ray actors; .[ray] extra)
     # ray_address = "auto"             # backend "ray" only: "local" (the default), "auto" or "host:port"
+    # chunk_timeout = 600.0            # also seed, nthread, target_only, start_timeout, max_attempts
 
     [world]                            # the simulated remote world (stands in for the robot)
     scene = "floating"
@@ -38,16 +39,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import (
-    AliasChoices,
-    BaseModel,
-    ConfigDict,
-    Field,
-    ValidationInfo,
-    field_validator,
-    model_validator,
-)
+from pydantic import AliasChoices, BaseModel, ConfigDict, Field, model_validator
 
+from avatar_station.farm.config import FarmConfig
 from common.service import HttpSettings
 from common.vocabulary import DEFAULT_SCENE, SceneName, WorldName
 from common.zenoh_config import AVATAR_ENDPOINT, ZenohSettings
@@ -61,39 +55,10 @@ class AvatarHttp(HttpSettings):
     port: Annotated[int, Field(ge=0, le=65535)] = 8470
 
 
-class FarmSettings(BaseModel):
-    """The robot farm (``avatar_station.farm.FarmConfig``): how many workers, and where they run.
-
-    ``backend = "process"`` spawns ``workers`` simulation processes on this host (0: simulate in the
-    daemon's process). ``backend = "ray"`` runs one Ray actor per worker (at least one) on a Ray cluster
-    and needs the ``ray`` extra; ``ray_address`` says which: unset or ``"local"`` starts a private Ray
-    instance with ``workers`` CPUs, ``"auto"`` joins the cluster this host is a node of, ``"host:port"``
-    joins the cluster whose head listens there (docs/deploy-ray.md)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    workers: Annotated[int, Field(ge=0, le=256)] = 2
-    backend: Literal["process", "ray"] = "process"
-    ray_address: str | None = None
-    seed: Annotated[int, Field(ge=0, lt=2**31)] = 0
-
-    @field_validator("backend")
-    @classmethod
-    def _ray_needs_workers(cls, backend: str, info: ValidationInfo) -> str:
-        if backend == "ray" and info.data.get("workers") == 0:
-            raise ValueError("backend 'ray' needs workers >= 1 (one Ray actor per worker)")
-        return backend
-
-    @field_validator("ray_address")
-    @classmethod
-    def _ray_address(cls, address: str | None, info: ValidationInfo) -> str | None:
-        if address is None:
-            return None
-        if info.data.get("backend", "ray") != "ray":
-            raise ValueError("ray_address is only used with backend = 'ray'; set that or drop the address")
-        from avatar_station.farm.base import check_ray_address  # the farm's own rule (imports MuJoCo)
-
-        return check_ray_address(address, "ray_address")
+FarmSettings = FarmConfig
+"""The ``[farm]`` table is the farm's own :class:`~avatar_station.farm.config.FarmConfig` (workers,
+backend, ray_address, seed, timeouts, …; one model, one set of rules); ``farm.scene`` follows
+``world.scene``. Kept under this name for the settings' callers."""
 
 
 class WorldSettings(BaseModel):
@@ -148,6 +113,18 @@ class AvatarConfig(BaseModel):
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
     zenoh: ZenohSettings = Field(default_factory=_default_zenoh)
     http: AvatarHttp = Field(default_factory=AvatarHttp)
-    farm: FarmSettings = Field(default_factory=FarmSettings)
+    farm: FarmConfig = Field(default_factory=FarmConfig)
     world: WorldSettings = Field(default_factory=WorldSettings)
     pipeline: PipelineSettings = Field(default_factory=PipelineSettings)
+
+    @model_validator(mode="after")
+    def _farm_simulates_the_world_scene(self) -> AvatarConfig:
+        """The farm simulates the world's scene: ``farm.scene`` follows ``world.scene`` (set only that)."""
+        if self.farm.scene != self.world.scene:
+            if "scene" in self.farm.model_fields_set:
+                raise ValueError(
+                    f"farm.scene ({self.farm.scene!r}) differs from world.scene ({self.world.scene!r}); "
+                    "the farm simulates the world's scene: set world.scene only"
+                )
+            self.farm = self.farm.model_copy(update={"scene": self.world.scene})
+        return self

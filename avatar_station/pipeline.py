@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from avatar_station.config import FarmSettings, PipelineSettings, WorldSettings
-from avatar_station.farm import Evaluator, FarmConfig, open_evaluator
+from avatar_station.farm import Evaluator, open_evaluator
 from avatar_station.grasp_task import GraspLearning, GraspPlan, GraspSetup, PerceptionUncertainty, learn_grasp
 from avatar_station.learning import LearningLoop, UpdateReport
 from avatar_station.robot import RobotInterface
@@ -123,16 +123,8 @@ class Pipeline:
         self._stats = {"jobs_run_total": 0, "updates_total": 0, "rollouts_total": 0, "deployments_total": 0}
 
     def start(self) -> Pipeline:
-        if self.evaluator is None:
-            farm = self.farm_settings
-            cfg = FarmConfig(
-                workers=farm.workers,
-                scene=self.world.scene,
-                seed=farm.seed,
-                backend=farm.backend,
-                ray_address=farm.ray_address,
-            )
-            self.evaluator = open_evaluator(cfg)
+        if self.evaluator is None:  # the farm simulates the world's scene
+            self.evaluator = open_evaluator(self.farm_settings.model_copy(update={"scene": self.world.scene}))
         return self
 
     def close(self) -> None:

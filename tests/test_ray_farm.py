@@ -224,11 +224,11 @@ def farm(cluster: Cluster) -> Iterator[RayFarm]:
 def test_the_ray_backend_is_configured_and_validated_clearly() -> None:
     assert FarmConfig().backend == "process" and FarmConfig().ray_address is None
     cases = [
-        ({"backend": "dask"}, "backend must be one of"),
-        ({"backend": "ray", "workers": 0}, "workers must be >= 1 with backend 'ray'"),
+        ({"backend": "dask"}, "backend\n.*'process' or 'ray'"),
+        ({"backend": "ray", "workers": 0}, "backend 'ray' needs workers >= 1"),
         ({"backend": "ray", "ray_address": "ray://head:10001"}, "'local', 'auto' or 'host:port'"),
         ({"backend": "ray", "ray_address": "head:70000"}, "'local', 'auto' or 'host:port'"),
-        ({"backend": "process", "ray_address": "auto"}, "backend is 'process'"),
+        ({"backend": "process", "ray_address": "auto"}, "only used with backend = 'ray'"),
     ]
     for kwargs, message in cases:
         with pytest.raises(ValueError, match=message):

@@ -18,9 +18,7 @@ Errors (all raised to the caller of :meth:`Evaluator.evaluate`):
 
 from __future__ import annotations
 
-import inspect
 import math
-import re
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Protocol, runtime_checkable
@@ -28,15 +26,11 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from avatar_station.farm.config import SCENE_KINDS
 from common.scene import resolve_object
 from common.sim import GraspResult, GraspSimulator, GraspTiming
 
 Array = NDArray[np.float64]
-SCENE_KINDS: tuple[str, ...] = ("floating", "arm")
-BACKENDS: tuple[str, ...] = ("process", "ray")
-_HOST_PORT = re.compile(
-    r"^(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9](?:[A-Za-z0-9.\-]*[A-Za-z0-9])?):(?P<port>[0-9]{1,5})$"
-)
 RESULT_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(GraspResult))
 
 
@@ -50,76 +44,6 @@ class WorkerError(RuntimeError):
 
 class FarmClosedError(RuntimeError):
     """The evaluator was used after it was closed."""
-
-
-@dataclass(frozen=True)
-class FarmConfig:
-    """How to run the farm.
-
-    ``workers``: simulation processes (0: simulate in this process). ``scene``: the scene kind every worker
-    builds (``"floating"`` hand, or ``"arm"`` once the scene builder has it). ``seed``: worker ``i`` seeds
-    anything worker-local with ``seed + i``. ``nthread``: MuJoCo threads per simulator (1 per process is
-    what scales). ``target_only``: build scenes holding only the target object (~35 % faster than all
-    five; the others stand far from the grasp). ``start_timeout``: seconds a worker may take to start;
-    ``chunk_timeout``: seconds one chunk of roll-outs may take before its worker is killed and replaced;
-    ``max_attempts``: how often a chunk is tried on fresh workers before the batch fails.
-
-    ``backend``: ``"process"`` (spawned worker processes on this host; ``workers = 0`` simulates in this
-    process) or ``"ray"`` (one Ray actor per worker, on a Ray cluster: :mod:`.ray_backend`, the ``ray``
-    extra). ``ray_address`` (Ray only; see :func:`check_ray_address`): ``None`` or ``"local"`` starts a
-    private Ray instance in this process with ``workers`` CPUs; ``"auto"`` joins the cluster this host is a
-    node of; ``"host:port"`` joins the cluster whose head (GCS) listens there.
-    """
-
-    workers: int = 2
-    scene: str = "floating"
-    seed: int = 0
-    nthread: int = 1
-    target_only: bool = True
-    start_timeout: float = 120.0
-    chunk_timeout: float = 600.0
-    max_attempts: int = 3
-    backend: str = "process"
-    ray_address: str | None = None
-
-    def __post_init__(self) -> None:
-        for name, low in (("workers", 0), ("nthread", 1), ("max_attempts", 1), ("seed", 0)):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < low:
-                raise ValueError(f"FarmConfig.{name} must be an integer >= {low}, got {value!r}")
-        if self.scene not in SCENE_KINDS:
-            raise ValueError(f"FarmConfig.scene must be one of {SCENE_KINDS}, got {self.scene!r}")
-        for name in ("start_timeout", "chunk_timeout"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-                raise ValueError(f"FarmConfig.{name} must be a positive number of seconds, got {value!r}")
-        if self.backend not in BACKENDS:
-            raise ValueError(f"FarmConfig.backend must be one of {BACKENDS}, got {self.backend!r}")
-        if self.backend == "ray" and self.workers < 1:
-            raise ValueError("FarmConfig.workers must be >= 1 with backend 'ray' (one Ray actor per worker)")
-        if self.ray_address is not None:
-            check_ray_address(self.ray_address, "FarmConfig.ray_address")
-            if self.backend != "ray":
-                raise ValueError(
-                    f"FarmConfig.ray_address is set ({self.ray_address!r}) but backend is {self.backend!r}; "
-                    "set backend = 'ray' or drop the address"
-                )
-
-
-def check_ray_address(address: object, field: str = "ray_address") -> str:
-    """``address`` if it is a Ray address the farm accepts, else ``ValueError`` naming ``field``:
-    ``"local"``, ``"auto"``, or ``"host:port"`` (a host name, IPv4 address or bracketed IPv6 address, and
-    the head's GCS port, 1–65535). Ray Client addresses (``ray://``) are refused: the farm is a driver on a
-    node of the cluster, not a remote client."""
-    if isinstance(address, str) and address in ("local", "auto"):
-        return address
-    match = _HOST_PORT.match(address) if isinstance(address, str) else None
-    if match is None or not 1 <= int(match["port"]) <= 65535:
-        raise ValueError(
-            f"{field} must be 'local', 'auto' or 'host:port' (the head node's GCS address, e.g. "
-            f"'10.0.0.5:6379'), got {address!r}"
-        )
-    return address
 
 
 @dataclass(frozen=True)
@@ -287,20 +211,13 @@ def merge_results(parts: Sequence[Mapping[str, np.ndarray]]) -> GraspResult:
     return GraspResult(**joined)
 
 
-_BUILD_TAKES_SCENE = "scene" in inspect.signature(GraspSimulator.build).parameters
-
-
 def build_simulator(target: str, kind: str, nthread: int = 1, target_only: bool = True) -> GraspSimulator:
     """A simulator for ``target`` in a scene of ``kind`` (``SCENE_KINDS``), holding only the target if
     ``target_only``."""
     if kind not in SCENE_KINDS:
         raise ValueError(f"scene kind must be one of {SCENE_KINDS}, got {kind!r}")
     objects = [target] if target_only else None
-    if _BUILD_TAKES_SCENE:
-        return GraspSimulator.build(target, nthread=nthread, objects=objects, scene=kind)  # type: ignore[call-arg]
-    if kind != "floating":
-        raise ValueError(f"scene kind {kind!r} is not available: this build has only the floating hand")
-    return GraspSimulator.build(target, nthread=nthread, objects=objects)
+    return GraspSimulator.build(target, nthread=nthread, objects=objects, scene=kind)
 
 
 class SimulatorCache:

@@ -6,7 +6,8 @@ import threading
 
 from numpy.typing import ArrayLike
 
-from avatar_station.farm.base import FarmClosedError, FarmConfig, FarmHealth, SimulatorCache, check_batch
+from avatar_station.farm.base import FarmClosedError, FarmHealth, SimulatorCache, check_batch
+from avatar_station.farm.config import FarmConfig
 from common.sim import GraspResult, GraspTiming
 
 
