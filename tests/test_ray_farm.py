@@ -1,5 +1,9 @@
-"""The Ray farm on a real two-node Ray cluster: bit for bit as in process, spread over both nodes, through
-actor deaths, refusing use after close.
+"""The Ray farm on a real two-node Ray cluster: spread over both nodes and bit for bit as in process,
+through actor deaths (``ray.kill`` and SIGKILL), an unplaceable farm, keeping the daemon's SIGTERM
+handler, ending the connection it opened, and the real avatar daemon running a job on it.
+
+What every backend must do (bit-identical results, worker deaths, timeouts, bad input, close) is tested
+for Ray and for processes through the same code in ``test_farm.py``.
 
 The cluster is started once for the module with Ray's own CLI: ``ray start --head --block`` and a second
 ``ray start --address=… --block`` joined to it, one CPU each, on loopback, with a private temp dir and a
@@ -13,7 +17,9 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import importlib.util
+import json
 import os
+import queue
 import secrets
 import shutil
 import signal
@@ -22,14 +28,15 @@ import subprocess
 import sys
 import tempfile
 import time
+import urllib.request
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from types import ModuleType
 
 import pytest
 
-from avatar_station import pipeline as pipeline_module
 from avatar_station.config import AvatarConfig
+from avatar_station.daemon import AvatarDaemon
 from avatar_station.farm import (
     FarmClosedError,
     FarmConfig,
@@ -39,15 +46,16 @@ from avatar_station.farm import (
     RayUnavailableError,
     open_evaluator,
 )
-from avatar_station.pipeline import Pipeline
-from avatar_station.robot import SimulatedRobot
-from avatar_station.store import JobStore
-from common import dmp
+from common import codec, dmp, keys
+from common.messages import JobResult, TaskSettings
 from common.operator import scripted_demo, split_demo
 from common.scene import OBJECTS
-from common.settings import SettingsError, parse_toml
+from common.settings import parse_toml
+from common.transport import Transport
+from common.zenoh_config import ZenohSettings, free_loopback_endpoint, wait_matching
+from input_station.demos import encode_job
 from input_station.scenario import stop_process
-from tests.test_farm import Demo, _assert_identical, _batch, _learning_costs
+from tests.test_farm import Demo, _assert_identical, _batch, import_ray, kill_during_learning
 
 BOX = OBJECTS["box"].default_pose
 START_TIMEOUT = 120.0  # seconds for a node to come up on a loaded 2-core machine
@@ -136,7 +144,7 @@ def _stop(cluster: Cluster) -> list[tuple[int, str]]:
 
 @pytest.fixture(scope="module")
 def ray_module() -> ModuleType:
-    return pytest.importorskip("ray", reason="Ray is not installed (the ray extra: pip install -e '.[ray]')")
+    return import_ray()
 
 
 @pytest.fixture(scope="module")
@@ -221,58 +229,6 @@ def farm(cluster: Cluster) -> Iterator[RayFarm]:
 
 
 # ---------------------------------------------------------------------------------------------- no cluster
-def test_the_ray_backend_is_configured_and_validated_clearly() -> None:
-    assert FarmConfig().backend == "process" and FarmConfig().ray_address is None
-    cases = [
-        ({"backend": "dask"}, "backend\n.*'process' or 'ray'"),
-        ({"backend": "ray", "workers": 0}, "backend 'ray' needs workers >= 1"),
-        ({"backend": "ray", "ray_address": "ray://head:10001"}, "'local', 'auto' or 'host:port'"),
-        ({"backend": "ray", "ray_address": "head:70000"}, "'local', 'auto' or 'host:port'"),
-        ({"backend": "process", "ray_address": "auto"}, "only used with backend = 'ray'"),
-    ]
-    for kwargs, message in cases:
-        with pytest.raises(ValueError, match=message):
-            FarmConfig(**kwargs)  # type: ignore[arg-type]
-    for address in ("local", "auto", "10.0.0.5:6379", "head.example:6379", "[::1]:6379"):
-        assert FarmConfig(backend="ray", ray_address=address).ray_address == address
-
-
-def test_the_avatar_settings_choose_the_ray_backend_and_its_address(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """``[farm]`` in the daemon's TOML: validated with the field named, and handed to the farm as is."""
-    text = '[farm]\nworkers = 3\nbackend = "ray"\nray_address = "10.0.0.5:6379"\n'
-    config = parse_toml(AvatarConfig, text, "avatar.toml")
-    opened: list[FarmConfig] = []
-
-    def fake_open(cfg: FarmConfig) -> InProcessEvaluator:
-        opened.append(cfg)
-        return InProcessEvaluator(FarmConfig(workers=0))
-
-    monkeypatch.setattr(pipeline_module, "open_evaluator", fake_open)
-    store = JobStore(tmp_path / "jobs.sqlite")
-    pipeline = Pipeline(
-        store=store,
-        robot=SimulatedRobot(config.world),
-        farm=config.farm,
-        world=config.world,
-        settings=config.pipeline,
-        notify=lambda rec: None,
-    ).start()
-    pipeline.close()
-    store.close()
-    assert [(c.backend, c.ray_address, c.workers) for c in opened] == [("ray", "10.0.0.5:6379", 3)]
-    bad = {
-        '[farm]\nbackend = "ray"\nworkers = 0\n': "farm.backend: .*workers >= 1",
-        '[farm]\nray_address = "auto"\n': "farm.ray_address: .*only used with backend = 'ray'",
-        '[farm]\nbackend = "ray"\nray_address = "ray://head:10001"\n': "farm.ray_address: .*'host:port'",
-        '[farm]\nbackend = "dask"\n': "farm.backend",
-    }
-    for text, message in bad.items():
-        with pytest.raises(SettingsError, match=message):
-            parse_toml(AvatarConfig, text, "avatar.toml")
-
-
 def test_without_ray_installed_the_ray_backend_says_how_to_get_it(monkeypatch: pytest.MonkeyPatch) -> None:
     """Before any Ray connection of this module: ``import ray`` is made to fail, as without the extra."""
     monkeypatch.setitem(sys.modules, "ray", None)
@@ -281,10 +237,16 @@ def test_without_ray_installed_the_ray_backend_says_how_to_get_it(monkeypatch: p
 
 
 # -------------------------------------------------------------------------------------- on the cluster
-def test_the_actors_are_spread_over_both_nodes(farm: RayFarm, ray_module: ModuleType) -> None:
+def test_the_actors_are_spread_over_both_nodes_and_equal_in_process_bit_for_bit(
+    demo: Demo, farm: RayFarm, local: InProcessEvaluator, ray_module: ModuleType
+) -> None:
+    trajectories, objects = _batch(demo, 7)
+    reference = local.evaluate("box", trajectories, demo.policy.dt, demo.timing, objects)
+    assert 0 < reference.success.sum() < 7  # a batch with both outcomes
+    _assert_identical(farm.evaluate("box", trajectories, demo.policy.dt, demo.timing, objects), reference)
     nodes = [n for n in ray_module.nodes() if n["Alive"]]
     assert len(nodes) == 2, nodes
-    assert sorted(farm.nodes) == sorted(n["NodeID"] for n in nodes)  # one actor on each node
+    assert sorted(map(str, farm.nodes)) == sorted(n["NodeID"] for n in nodes)  # one actor on each node
     health = farm.health()
     assert health.ok and health.backend.startswith("ray (127.0.0.1:")
     assert [w.seed for w in health.workers] == [7, 8]
@@ -297,65 +259,22 @@ def test_opening_the_farm_keeps_the_daemons_sigterm_handler(farm: RayFarm) -> No
     assert OPENING["sigterm"] is _daemon_sigterm
 
 
-def test_ray_farm_equals_in_process_bit_for_bit(demo: Demo, farm: RayFarm, local: InProcessEvaluator) -> None:
-    trajectories, objects = _batch(demo, 7)
-    reference = local.evaluate("box", trajectories, demo.policy.dt, demo.timing, objects)
-    assert 0 < reference.success.sum() < 7  # a batch with both outcomes
-    _assert_identical(farm.evaluate("box", trajectories, demo.policy.dt, demo.timing, objects), reference)
-    assert _learning_costs(demo, farm) == _learning_costs(demo, local)
-    assert any("box/floating" in w.scenes for w in farm.health().workers)
-
-
 @pytest.mark.parametrize("how", ["ray.kill", "SIGKILL"])
-def test_an_actor_killed_mid_batch_is_replaced_and_its_rollouts_rerun(
+def test_an_actor_killed_mid_batch_is_replaced_on_the_freed_node(
     demo: Demo, farm: RayFarm, local: InProcessEvaluator, ray_module: ModuleType, how: str
 ) -> None:
-    undisturbed = _learning_costs(demo, local)
-    chunks: list[int] = []
-    farm.on_chunk_started = lambda index, pid: chunks.append(pid)
-    try:
-        assert _learning_costs(demo, farm) == undisturbed
-    finally:
-        farm.on_chunk_started = None
-    started: list[int] = []
-    killed: list[int] = []
+    """Killed through Ray or by its pid (both nodes run on this host), mid-way through learning: the costs
+    are the undisturbed in-process run's, and the replacement takes the CPU the dead actor freed."""
 
-    def kill_once(index: int, pid: int) -> None:
-        started.append(pid)
-        if len(started) == 3:  # the first chunk of the second update: mid-way through the run
-            killed.append(pid)
-            if how == "ray.kill":
-                ray_module.kill(farm.actors[index], no_restart=True)
-            else:
-                os.kill(pid, signal.SIGKILL)  # both nodes run on this host
+    def kill(index: int, pid: int) -> None:
+        if how == "ray.kill":
+            ray_module.kill(farm.actors[index], no_restart=True)
+        else:
+            os.kill(pid, signal.SIGKILL)
 
-    before = farm.health()
-    farm.on_chunk_started = kill_once
-    try:
-        disturbed = _learning_costs(demo, farm)
-    finally:
-        farm.on_chunk_started = None
-    assert disturbed == undisturbed
-    assert len(started) == len(chunks) + 1  # the lost chunk was run again, during the batch
-    health = farm.health()
-    assert len(killed) == 1 and killed[0] not in farm.pids
-    assert health.ok and health.restarts == before.restarts + 1
-    assert [w.seed for w in health.workers] == [7, 8]  # the replacement keeps its index's seed
-    assert sorted(farm.nodes) == sorted(w.node for w in before.workers)  # and takes the freed node's CPU
-
-
-def test_an_actor_that_raises_reports_to_the_caller_and_the_farm_lives_on(demo: Demo, farm: RayFarm) -> None:
-    trajectories, objects = _batch(demo, 4)
-    bad = trajectories.copy()
-    bad[3, 50:, 0] = 9.0  # leaves the scene: the actor's simulator refuses it
-    pids = farm.pids
-    with pytest.raises(ValueError, match="leave the scene") as info:
-        farm.evaluate("box", bad, demo.policy.dt, demo.timing, objects)
-    assert "roll-outs 2..3" in str(info.value) and any("Traceback" in n for n in info.value.__notes__)
-    with pytest.raises(ValueError, match="unknown object"):
-        farm.evaluate("teapot", trajectories, demo.policy.dt, demo.timing, objects)
-    assert farm.pids == pids
-    assert farm.evaluate("box", trajectories, demo.policy.dt, demo.timing, objects).fingers.shape == (4,)
+    before, after = kill_during_learning(demo, farm, local, kill)
+    assert [w.seed for w in after.workers] == [7, 8]
+    assert sorted(map(str, farm.nodes)) == sorted(str(w.node) for w in before.workers)
 
 
 def test_a_farm_the_cluster_cannot_place_fails_to_start_clearly(
@@ -383,3 +302,62 @@ def test_after_close_the_farm_refuses_use(demo: Demo, farm: RayFarm, ray_module:
     health = farm.health()
     assert health.closed and not health.ok
     assert not ray_module.is_initialized()
+
+
+def _result_of(link: Transport, job_id: str, timeout: float) -> JobResult:
+    """The first JobResult for ``job_id`` that arrives on ``link`` within ``timeout`` seconds."""
+    end = time.monotonic() + timeout
+    while (left := end - time.monotonic()) > 0:
+        try:
+            item = link.inbox.get(timeout=left)
+        except queue.Empty:
+            break
+        if item is not None and item.key == keys.job_result(job_id):
+            return codec.decode(item.payload, expect=JobResult)
+    raise AssertionError(f"no result for job {job_id} within {timeout} s")
+
+
+@pytest.mark.timeout(900)
+def test_the_avatar_daemon_learns_and_deploys_a_job_on_the_ray_farm(
+    cluster: Cluster, farm: RayFarm, ray_module: ModuleType, tmp_path: Path
+) -> None:
+    """With the module's farm closed (the cluster's two CPUs are free): the real avatar daemon, its
+    settings parsed from TOML with ``farm.backend = "ray"`` on the cluster's address, its Zenoh session
+    listening on loopback. A job whose box moved (10, 5) cm and is perceived 4 cm off (the DMP alone misses)
+    comes in over Zenoh as the input station sends it; the daemon learns on the Ray actors, deploys, and
+    the result comes back over Zenoh; its /health shows the Ray farm that did the work."""
+    farm.close()
+    endpoint = free_loopback_endpoint()
+    port = int(free_loopback_endpoint().rsplit(":", 1)[1])
+    text = (
+        f'store = "{tmp_path / "avatar.sqlite"}"\n'
+        f'[zenoh]\nlisten = ["{endpoint}"]\n'
+        f"[http]\nport = {port}\n"
+        f'[farm]\nworkers = 2\nbackend = "ray"\nray_address = "{cluster.address}"\n'
+        f"start_timeout = {START_TIMEOUT}\n"
+        "[world]\nshift = [0.10, 0.05]\nperception_error = 0.04\nperception_seed = 2\nuncertainty = 0.04\n"
+    )
+    config = parse_toml(AvatarConfig, text, "avatar.toml")  # what the daemon's command line does
+    task = TaskSettings(learning_world="true", exploration_goal=0.01, max_updates=40, max_attempts=1, seed=2)
+    request = encode_job(scripted_demo("box"), "box", [0.0, 0.0, 0.035, 0.0, 0.0, 0.0], task=task)
+    with (
+        AvatarDaemon(config) as daemon,
+        Transport(ZenohSettings(mode="client", connect=[endpoint])) as link,
+    ):
+        assert isinstance(daemon.pipeline and daemon.pipeline.evaluator, RayFarm)
+        link.subscribe(keys.job_down_all(request.job_id))
+        publisher = link.publisher(keys.job_request(request.job_id))
+        assert wait_matching(publisher, 30.0), "the avatar's job subscriber is not visible"
+        publisher.put(codec.encode(request))
+        result = _result_of(link, request.job_id, timeout=600.0)
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=30) as response:
+            health = json.loads(response.read())
+        alive = sorted(n["NodeID"] for n in ray_module.nodes() if n["Alive"])
+    assert result.state == "succeeded" and result.success, result
+    assert result.update_count >= 1  # it learned: the DMP alone failed in simulation
+    farm = health["farm"]
+    assert farm["ok"] and farm["backend"] == f"ray ({cluster.address})"
+    assert farm["batches"] >= 1 + result.update_count and farm["rollouts"] >= 8 * result.update_count
+    assert sorted(w["node"] for w in farm["workers"]) == alive  # one actor on each node
+    assert all(w["rollouts"] > 0 for w in farm["workers"])  # both did work
+    assert not ray_module.is_initialized()  # closing the daemon closed its farm and its connection
