@@ -310,6 +310,7 @@ def test_health_reports_workers_seeds_and_scenes(backend: str, farm: Farm[Any]) 
     health = farm.health()
     assert health.ok and health.backend == LABELS[backend]
     assert all(w.alive and w.ready and not w.busy for w in health.workers)
+    assert [w.seed for w in health.workers] == [7, 8]  # seed + index
     assert all(w.pid == pid for w, pid in zip(health.workers, farm.pids, strict=True))
     assert all((w.node is not None) == (backend == "ray") for w in health.workers)
     assert any("box/floating" in w.scenes for w in health.workers)
