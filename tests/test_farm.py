@@ -48,6 +48,9 @@ ROOT = Path(__file__).resolve().parents[1]
 BOX = OBJECTS["box"].default_pose
 BACKENDS = ("process", "ray")
 LABELS = {"process": "processes (spawn)", "ray": "ray (local)"}
+RAY_TOKEN = secrets.token_hex(32)
+"""The authentication token of every Ray instance the tests start (here and in ``test_ray_farm.py``): a
+process keeps the first token it used for all its later Ray connections."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,7 +80,7 @@ def ray_instance() -> Iterator[ModuleType]:
     beside it) with a fresh authentication token, its SIGTERM handler undone, shut down at the end."""
     ray = import_ray()
     with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("RAY_AUTH_TOKEN", secrets.token_hex(32))
+        mp.setenv("RAY_AUTH_TOKEN", RAY_TOKEN)
         mp.setenv("RAY_USAGE_STATS_ENABLED", "0")
         mp.delenv("RAY_AUTH_TOKEN_PATH", raising=False)
         mp.delenv("RAY_ADDRESS", raising=False)

@@ -20,7 +20,6 @@ import importlib.util
 import json
 import os
 import queue
-import secrets
 import shutil
 import signal
 import socket
@@ -55,7 +54,7 @@ from common.transport import Transport
 from common.zenoh_config import ZenohSettings, free_loopback_endpoint, wait_matching
 from input_station.demos import encode_job
 from input_station.scenario import stop_process
-from tests.test_farm import Demo, _assert_identical, _batch, import_ray, kill_during_learning
+from tests.test_farm import RAY_TOKEN, Demo, _assert_identical, _batch, import_ray, kill_during_learning
 
 BOX = OBJECTS["box"].default_pose
 START_TIMEOUT = 120.0  # seconds for a node to come up on a loaded 2-core machine
@@ -150,7 +149,7 @@ def ray_module() -> ModuleType:
 @pytest.fixture(scope="module")
 def cluster(ray_module: ModuleType, free_port: Callable[[], int]) -> Iterator[Cluster]:
     temp_dir = Path(tempfile.mkdtemp(prefix="mmt-ray-"))  # short: Ray's unix socket paths live under it
-    token = secrets.token_hex(32)
+    token = RAY_TOKEN  # fresh for this test run, and the one this process's Ray connections all use
     env = {k: v for k, v in os.environ.items() if k not in ("RAY_ADDRESS", "RAY_AUTH_TOKEN_PATH")}
     env.update(RAY_AUTH_TOKEN=token, RAY_USAGE_STATS_ENABLED="0")
     port = free_port()
