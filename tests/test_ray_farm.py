@@ -354,9 +354,9 @@ def test_the_avatar_daemon_learns_and_deploys_a_job_on_the_ray_farm(
         alive = sorted(n["NodeID"] for n in ray_module.nodes() if n["Alive"])
     assert result.state == "succeeded" and result.success, result
     assert result.update_count >= 1  # it learned: the DMP alone failed in simulation
-    farm = health["farm"]
-    assert farm["ok"] and farm["backend"] == f"ray ({cluster.address})"
-    assert farm["batches"] >= 1 + result.update_count and farm["rollouts"] >= 8 * result.update_count
-    assert sorted(w["node"] for w in farm["workers"]) == alive  # one actor on each node
-    assert all(w["rollouts"] > 0 for w in farm["workers"])  # both did work
+    report = health["farm"]
+    assert report["ok"] and report["backend"] == f"ray ({cluster.address})"
+    assert report["batches"] >= 1 + result.update_count and report["rollouts"] >= 8 * result.update_count
+    assert sorted(w["node"] for w in report["workers"]) == alive  # one actor on each node
+    assert all(w["rollouts"] > 0 for w in report["workers"])  # both did work
     assert not ray_module.is_initialized()  # closing the daemon closed its farm and its connection
