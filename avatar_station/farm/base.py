@@ -19,6 +19,8 @@ Errors (all raised to the caller of :meth:`Evaluator.evaluate`):
 from __future__ import annotations
 
 import math
+import random
+import traceback
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Protocol, runtime_checkable
@@ -32,6 +34,8 @@ from common.sim import GraspResult, GraspSimulator, GraspTiming
 
 Array = NDArray[np.float64]
 RESULT_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(GraspResult))
+ErrorReport = tuple[bool, str, str, str]
+"""A worker's error: ``(is ValueError, type name, message, remote traceback)``."""
 
 
 class FarmError(RuntimeError):
@@ -245,3 +249,21 @@ class SimulatorCache:
         for sim in self._sims.values():
             sim.close()
         self._sims.clear()
+
+
+def seed_worker(seed: int) -> None:
+    """Seed anything worker-local (Python's and numpy's global generators) with the worker's own seed."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+
+
+def simulate(
+    cache: SimulatorCache, batch: Batch
+) -> tuple[dict[str, np.ndarray], None] | tuple[None, ErrorReport]:
+    """A worker's run of one chunk: ``(result arrays, None)``, or ``(None, report)`` of the exception it
+    raised (a worker never raises: it sends the error back to the caller and lives on)."""
+    try:
+        result = cache.run(batch)
+    except Exception as exc:
+        return None, (isinstance(exc, ValueError), type(exc).__name__, str(exc), traceback.format_exc())
+    return result_arrays(result), None

@@ -25,20 +25,16 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-import random
 import secrets
 import signal
 import threading
-import traceback
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-import numpy as np
-
-from avatar_station.farm.base import Batch, FarmError, SimulatorCache, result_arrays
+from avatar_station.farm.base import Batch, FarmError, SimulatorCache, seed_worker, simulate
 from avatar_station.farm.config import FarmConfig
 from avatar_station.farm.scheduler import ChunkDone, ChunkStarted, Event, Farm, Info, Job, Lost, Ready, Slot
 
@@ -72,8 +68,7 @@ class FarmActor:
     """
 
     def __init__(self, index: int, seed: int, kind: str, nthread: int, target_only: bool) -> None:
-        random.seed(seed)
-        np.random.seed(seed % 2**32)
+        seed_worker(seed)
         self.index = index
         self.cache = SimulatorCache(kind, nthread, target_only)
         self.rollouts = 0
@@ -86,18 +81,11 @@ class FarmActor:
 
     def run(self, batch: Batch) -> tuple[Any, ...]:
         """``("result", {field: array})`` or ``("error", is_value_error, type name, message, traceback)``."""
-        try:
-            result = self.cache.run(batch)
-        except Exception as exc:  # every error goes back to the caller; the actor lives on
-            return (
-                "error",
-                isinstance(exc, ValueError),
-                type(exc).__name__,
-                str(exc),
-                traceback.format_exc(),
-            )
+        arrays, error = simulate(self.cache, batch)
+        if error is not None:
+            return ("error", *error)
         self.rollouts += batch.size
-        return ("result", result_arrays(result))
+        return ("result", arrays)
 
 
 # ----------------------------------------------------------------------------------------- the connection

@@ -43,6 +43,7 @@ from numpy.typing import ArrayLike
 
 from avatar_station.farm.base import (
     Batch,
+    ErrorReport,
     FarmClosedError,
     FarmError,
     FarmHealth,
@@ -64,8 +65,6 @@ W = TypeVar("W")
 Job = tuple[int, int]
 """A chunk in flight: ``(batch id, chunk index)``."""
 Arrays = dict[str, np.ndarray]
-ErrorReport = tuple[bool, str, str, str]
-"""A worker's error: ``(is ValueError, type name, message, remote traceback)``."""
 
 
 class WorkerLost(Exception):

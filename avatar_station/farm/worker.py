@@ -19,14 +19,10 @@ seeds anything worker-local with its own seed.
 from __future__ import annotations
 
 import os
-import random
 import signal
-import traceback
 from multiprocessing.connection import Connection
 
-import numpy as np
-
-from avatar_station.farm.base import Batch, SimulatorCache, result_arrays
+from avatar_station.farm.base import Batch, SimulatorCache, seed_worker, simulate
 
 RUN, PING, STOP = "run", "ping", "stop"
 READY, STARTED, RESULT, ERROR, PONG = "ready", "started", "result", "error", "pong"
@@ -35,8 +31,7 @@ READY, STARTED, RESULT, ERROR, PONG = "ready", "started", "result", "error", "po
 def serve(conn: Connection, seed: int, kind: str, nthread: int, target_only: bool) -> None:
     """The worker's main loop (the target of the spawned process)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
+    seed_worker(seed)
     cache = SimulatorCache(kind, nthread, target_only)
     rollouts = 0
     try:
@@ -63,16 +58,7 @@ def serve(conn: Connection, seed: int, kind: str, nthread: int, target_only: boo
 
 
 def _run(cache: SimulatorCache, batch_id: int, chunk_id: int, batch: Batch) -> tuple[object, ...]:
-    try:
-        result = cache.run(batch)
-    except Exception as exc:  # every error goes back to the caller; the worker lives on
-        return (
-            ERROR,
-            batch_id,
-            chunk_id,
-            isinstance(exc, ValueError),
-            type(exc).__name__,
-            str(exc),
-            traceback.format_exc(),
-        )
-    return (RESULT, batch_id, chunk_id, result_arrays(result))
+    arrays, error = simulate(cache, batch)
+    if error is not None:
+        return (ERROR, batch_id, chunk_id, *error)
+    return (RESULT, batch_id, chunk_id, arrays)
