@@ -318,7 +318,7 @@ def _result_of(link: Transport, job_id: str, timeout: float) -> JobResult:
 
 @pytest.mark.timeout(900)
 def test_the_avatar_daemon_learns_and_deploys_a_job_on_the_ray_farm(
-    cluster: Cluster, farm: RayFarm, ray_module: ModuleType, tmp_path: Path
+    cluster: Cluster, farm: RayFarm, ray_module: ModuleType, tmp_path: Path, free_port: Callable[[], int]
 ) -> None:
     """With the module's farm closed (the cluster's two CPUs are free): the real avatar daemon, its
     settings parsed from TOML with ``farm.backend = "ray"`` on the cluster's address, its Zenoh session
@@ -327,7 +327,7 @@ def test_the_avatar_daemon_learns_and_deploys_a_job_on_the_ray_farm(
     the result comes back over Zenoh; its /health shows the Ray farm that did the work."""
     farm.close()
     endpoint = free_loopback_endpoint()
-    port = int(free_loopback_endpoint().rsplit(":", 1)[1])
+    port = free_port()
     text = (
         f'store = "{tmp_path / "avatar.sqlite"}"\n'
         f'[zenoh]\nlisten = ["{endpoint}"]\n'
