@@ -218,8 +218,7 @@ def merge_results(parts: Sequence[Mapping[str, np.ndarray]]) -> GraspResult:
 def build_simulator(target: str, kind: str, nthread: int = 1, target_only: bool = True) -> GraspSimulator:
     """A simulator for ``target`` in a scene of ``kind`` (``SCENE_KINDS``), holding only the target if
     ``target_only``."""
-    if kind not in SCENE_KINDS:
-        raise ValueError(f"scene kind must be one of {SCENE_KINDS}, got {kind!r}")
+    SCENE_KINDS.check(kind)  # UnknownName (a ValueError) listing the known kinds
     objects = [target] if target_only else None
     return GraspSimulator.build(target, nthread=nthread, objects=objects, scene=kind)
 

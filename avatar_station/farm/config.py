@@ -1,8 +1,8 @@
 """The farm's one configuration model: what the avatar's ``[farm]`` TOML table validates into and what
 every farm backend takes.
 
-This module imports only pydantic (no numpy, no MuJoCo), so the station's settings can be checked before
-the heavy imports (``avatar_station.cli``).
+This module imports only pydantic and the vocabulary (no numpy, no MuJoCo), so the station's settings can
+be checked before the heavy imports (``avatar_station.cli``).
 """
 
 from __future__ import annotations
@@ -12,7 +12,9 @@ from typing import Annotated, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
-SCENE_KINDS: tuple[str, ...] = ("floating", "arm")
+from common.vocabulary import DEFAULT_SCENE, SCENE_KINDS, SceneName
+
+__all__ = ["BACKENDS", "SCENE_KINDS", "FarmConfig", "check_ray_address"]
 Backend = Literal["process", "ray"]
 BACKENDS: tuple[str, ...] = get_args(Backend)
 _HOST_PORT = re.compile(
@@ -26,7 +28,8 @@ class FarmConfig(BaseModel):
     pydantic's ``ValidationError``, naming the field).
 
     ``workers``: simulation workers (process backend: 0 simulates in this process). ``scene``: the scene
-    kind every worker builds (``SCENE_KINDS``; in the avatar's TOML it follows ``world.scene``).
+    kind every worker builds (``common.vocabulary.SCENE_KINDS``; in the avatar's TOML it follows
+    ``world.scene``).
     ``seed``: worker ``i`` seeds anything worker-local with ``seed + i``. ``nthread``: MuJoCo threads per
     simulator (1 per process is what scales). ``target_only``: build scenes holding only the target
     object (~35 % faster than all five; the others stand far from the grasp). ``start_timeout``: seconds a
@@ -44,7 +47,7 @@ class FarmConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
     workers: Annotated[int, Field(ge=0, le=256)] = 2
-    scene: str = "floating"
+    scene: SceneName = DEFAULT_SCENE
     seed: Annotated[int, Field(ge=0, lt=2**31)] = 0
     nthread: Annotated[int, Field(ge=1, le=64)] = 1
     target_only: bool = True
@@ -53,13 +56,6 @@ class FarmConfig(BaseModel):
     max_attempts: Annotated[int, Field(ge=1, le=100)] = 3
     backend: Backend = "process"
     ray_address: str | None = None
-
-    @field_validator("scene")
-    @classmethod
-    def _known_scene(cls, scene: str) -> str:
-        if scene not in SCENE_KINDS:
-            raise ValueError(f"scene must be one of {SCENE_KINDS}, got {scene!r}")
-        return scene
 
     @field_validator("backend")
     @classmethod
