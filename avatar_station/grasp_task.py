@@ -56,6 +56,7 @@ from common.messages import TaskSettings
 from common.scene import OBJECTS, resolve_object
 from common.sim import GraspResult, GraspTiming
 from common.vocabulary import DEFAULT_LEARNER, LEARNERS, WORLDS
+from common.workspace import check_pose
 
 Array = NDArray[np.float64]
 World = str
@@ -94,9 +95,9 @@ class LearningWorld:
     def __post_init__(self) -> None:
         if self.kind not in WORLDS:
             raise ValueError(f"learning world must be one of {WORLDS.names()}, got {self.kind!r}")
-        object.__setattr__(self, "perceived", _pose("perceived pose", self.perceived))
+        object.__setattr__(self, "perceived", check_pose("perceived pose", self.perceived))
         if self.true is not None:
-            object.__setattr__(self, "true", _pose("true pose", self.true))
+            object.__setattr__(self, "true", check_pose("true pose", self.true))
         elif self.kind == "true":
             raise ValueError("the 'true' learning world needs the object's true pose")
 
@@ -134,8 +135,8 @@ def grasp_goal_bounds(
     within ``sigmas`` yaw deviations (at least ``MIN_YAW_BOUND``); roll and pitch within ``TILT_BOUND``.
     """
     spec = OBJECTS[resolve_object(target)]
-    g = _pose("goal", goal)
-    obj = _pose("object pose", object_pose)
+    g = check_pose("goal", goal)
+    obj = check_pose("object pose", object_pose)
     u = uncertainty or PerceptionUncertainty()
     if not (math.isfinite(sigmas) and sigmas > 0):
         raise ValueError(f"sigmas must be positive, got {sigmas!r}")
@@ -418,9 +419,9 @@ class GraspSetup:
     def __post_init__(self) -> None:
         object.__setattr__(self, "target", resolve_object(self.target))
         for name in ("hand_start", "demo_object_pose", "perceived_pose"):
-            object.__setattr__(self, name, _pose(name, getattr(self, name)))
+            object.__setattr__(self, name, check_pose(name, getattr(self, name)))
         if self.true_pose is not None:
-            object.__setattr__(self, "true_pose", _pose("true_pose", self.true_pose))
+            object.__setattr__(self, "true_pose", check_pose("true_pose", self.true_pose))
         if not isinstance(self.timing, GraspTiming):
             raise ValueError(f"timing must be a GraspTiming, got {type(self.timing).__name__}")
         if not isinstance(self.uncertainty, PerceptionUncertainty):
@@ -537,12 +538,3 @@ def learn_grasp(
         learning.world,
         problem.bounds,
     )
-
-
-def _pose(name: str, pose: ArrayLike) -> Array:
-    a = np.array(pose, dtype=float)
-    if a.shape != (6,):
-        raise ValueError(f"{name} must be a 6-D pose (x, y, z, roll, pitch, yaw), got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} contains NaN or infinite values")
-    return a

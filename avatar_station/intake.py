@@ -3,7 +3,9 @@
 A JobRequest arrives on ``mmt/up/jobs/<job_id>``. The key's id must be a canonical UUID; the payload must
 decode (``common.codec``: size limit, msgpack, schema version, message type, field types, finite arrays)
 into a :class:`~common.messages.JobRequest` whose id matches the key; its DMP must rebuild
-(``Dmp.from_arrays``) and roll out to finite poses. Anything else is *rejected*: recorded with a reason
+(``Dmp.from_arrays``) and roll out to finite poses; the object's pose, the DMP's start and goal and its
+roll-out must lie in the workspace (:mod:`common.workspace`; reason ``bad_pose``, the field named). Anything
+else is *rejected*: recorded with a reason
 code and a message (the job store keeps a ``rejected`` job when the key carries a usable id, otherwise a
 row in ``rejections``), and the reason goes back on the downlink. A rejection never raises out of here.
 """
@@ -19,6 +21,7 @@ from common import keys
 from common.dmp import Dmp
 from common.messages import JobRequest
 from common.station import Refusal, decode_sample
+from common.workspace import RECORDING_SLACK, PoseError, check_pose, check_poses
 
 log = logging.getLogger(__name__)
 
@@ -50,4 +53,11 @@ def parse_job_request(key: str, payload: bytes, *, max_size: int) -> Accepted | 
         return Rejected(job_id, "bad_dmp", f"the DMP cannot be used: {exc}")
     if not np.all(np.isfinite(poses)):
         return Rejected(job_id, "bad_dmp", "the DMP rolls out to NaN or infinite poses")
+    try:
+        check_pose("object_pose", request.object_pose, workspace=True)
+        check_pose("dmp.start", dmp.start, workspace=True, slack=RECORDING_SLACK)
+        check_pose("dmp.goal", dmp.goal, workspace=True, slack=RECORDING_SLACK)
+        check_poses("the DMP's roll-out", poses, workspace=True, slack=RECORDING_SLACK)
+    except PoseError as exc:
+        return Rejected(job_id, "bad_pose", str(exc))
     return Accepted(job_id, request, dmp)

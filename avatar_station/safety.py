@@ -25,6 +25,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from common.scene import GRASP_CLEARANCE, TIMESTEP
 from common.sim import GraspTiming, commanded_poses
+from common.workspace import WORKSPACE_HIGH, WORKSPACE_LOW
 
 Array = NDArray[np.float64]
 CHECK_STEP = 0.01  # seconds: the command rate at which a deployment is judged
@@ -34,8 +35,8 @@ CHECK_STEP = 0.01  # seconds: the command rate at which a deployment is judged
 class SafetyLimits:
     """Limits of the envelope (metres, seconds, radians). Defaults suit the table scene."""
 
-    workspace_low: tuple[float, float, float] = (-0.8, -0.8, 0.0)
-    workspace_high: tuple[float, float, float] = (0.8, 0.8, 0.8)
+    workspace_low: tuple[float, float, float] = WORKSPACE_LOW
+    workspace_high: tuple[float, float, float] = WORKSPACE_HIGH
     min_height: float = GRASP_CLEARANCE - 0.012
     max_speed: float = 1.5
     max_acceleration: float = 10.0

@@ -48,6 +48,7 @@ from scipy.linalg import expm
 from scipy.signal import butter, filtfilt, lfilter
 
 from common import frames
+from common.workspace import check_pose
 
 Array = NDArray[np.float64]
 Formulation = Literal["shape", "scaled"]
@@ -221,7 +222,7 @@ class Dmp:
         Missing arguments take the demonstrated values. ``weights`` (6, K) replaces the fitted ones.
         """
         w = self.weights if weights is None else _check_weights(weights, self.n_basis, batched=False)
-        g = None if goal is None else _check_pose("goal", goal)
+        g = None if goal is None else check_pose("goal", goal)
         poses = self.rollout_batch(
             w[None], goals=None if g is None else g[None], start=start, duration=duration
         )
@@ -245,7 +246,7 @@ class Dmp:
             if g.shape != (b, N_DIMS):
                 raise ValueError(f"goals must have shape ({b}, 6) to match the weights, got {g.shape}")
             _require_finite("goals", g)
-        y0 = self.start if start is None else _check_pose("start", start)
+        y0 = self.start if start is None else check_pose("start", start)
         tau = self.duration if duration is None else float(duration)
         if not (math.isfinite(tau) and tau > 0):
             raise ValueError(f"duration must be a positive finite number of seconds, got {duration!r}")
@@ -287,9 +288,9 @@ class Dmp:
         its frame now, so the grasp moves and turns with the object. ``start`` is where the hand is now
         (default: the demonstrated start). Returns ``(start, goal)``.
         """
-        then = _check_pose("object_then", object_then)
-        now = _check_pose("object_now", object_now)
-        y0 = self.start.copy() if start is None else _check_pose("start", start)
+        then = check_pose("object_then", object_then)
+        now = check_pose("object_now", object_now)
+        y0 = self.start.copy() if start is None else check_pose("start", start)
         return y0, frames.transfer_pose(self.goal, then, now)
 
     def with_weights(self, weights: ArrayLike) -> Dmp:
@@ -486,14 +487,6 @@ def _smooth(t: Array, y: Array, cutoff_hz: float | None) -> tuple[Array, Array]:
 def _require_finite(name: str, a: Array) -> None:
     if not np.all(np.isfinite(a)):
         raise ValueError(f"{name} contains NaN or infinite values")
-
-
-def _check_pose(name: str, v: ArrayLike) -> Array:
-    a = np.asarray(v, dtype=float)
-    if a.shape != (N_DIMS,):
-        raise ValueError(f"{name} must be a 6-D pose (x, y, z, roll, pitch, yaw), got shape {a.shape}")
-    _require_finite(name, a)
-    return a
 
 
 def _check_weights(w: ArrayLike, n_basis: int, *, batched: bool) -> Array:

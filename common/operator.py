@@ -27,6 +27,7 @@ from numpy.typing import ArrayLike, NDArray
 from common import frames
 from common.scene import DEFAULT_HAND_POSE, OBJECTS, grasp_pose, resolve_object
 from common.sim import GraspTiming, min_jerk
+from common.workspace import check_pose
 
 Array = NDArray[np.float64]
 
@@ -115,8 +116,8 @@ def scripted_demo(
     """
     timing = timing or OperatorTiming()
     name = resolve_object(target)
-    pose = OBJECTS[name].default_pose if object_pose is None else _check_pose("object_pose", object_pose)
-    y0 = DEFAULT_HAND_POSE.copy() if start is None else _check_pose("start", start)
+    pose = OBJECTS[name].default_pose if object_pose is None else check_pose("object_pose", object_pose)
+    y0 = DEFAULT_HAND_POSE.copy() if start is None else check_pose("start", start)
     if not (math.isfinite(rate) and 10.0 <= rate <= 10000.0):
         raise ValueError(f"rate must be between 10 Hz and 10 kHz, got {rate!r}")
     if not (math.isfinite(tremor) and 0.0 <= tremor <= 0.01):
@@ -233,12 +234,3 @@ def _tremor(n: int, rate: float, rms: float, rng: np.random.Generator) -> Array:
     noise /= np.maximum(noise.std(axis=0, keepdims=True), 1e-12)
     scale = np.full(6, rms)
     return noise * scale
-
-
-def _check_pose(name: str, pose: ArrayLike) -> Array:
-    a = np.asarray(pose, dtype=float)
-    if a.shape != (6,):
-        raise ValueError(f"{name} must be a 6-D pose (x, y, z, roll, pitch, yaw), got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} contains NaN or infinite values")
-    return a

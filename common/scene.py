@@ -64,7 +64,11 @@ from numpy.typing import ArrayLike, NDArray
 
 from common import arm as arm_module
 from common import frames
+from common.mujoco_log import route_log
 from common.vocabulary import OBJECT_KINDS, SCENE_KINDS
+from common.workspace import TABLE_HALF, check_pose, check_poses
+
+route_log()  # a process a daemon spawned writes MuJoCo's warnings where the daemon's go (common.mujoco_log)
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -174,7 +178,7 @@ def grasp_pose(target: str, object_pose: ArrayLike) -> Array:
     object's frame, so for an object that is upright it is the same grasp wherever the object stands.
     """
     spec = OBJECTS[resolve_object(target)]
-    pose = _check_pose("object_pose", object_pose)
+    pose = check_pose("object_pose", object_pose)
     offset = np.array([0.0, 0.0, GRASP_CLEARANCE - spec.rest_height, 0.0, 0.0, 0.0])
     goal = frames.matrix_to_pose(frames.pose_to_matrix(pose) @ frames.pose_to_matrix(offset))
     goal[3:6] = frames.nearest_angles(goal[3:6], pose[3:6])
@@ -260,8 +264,8 @@ class Scene:
         simulator does so at every step, starting at the trajectory's first pose, where the hand is).
         In the arm scene the arm takes the inverse-kinematics configuration of ``hand_pose``.
         """
-        hand = DEFAULT_HAND_POSE if hand_pose is None else _check_pose("hand_pose", hand_pose)
-        obj = None if object_pose is None else _check_pose("object_pose", object_pose)
+        hand = DEFAULT_HAND_POSE if hand_pose is None else check_pose("hand_pose", hand_pose)
+        obj = None if object_pose is None else check_pose("object_pose", object_pose)
         return self.initial_states(hand[None], None if obj is None else obj[None])[0]
 
     def initial_states(
@@ -276,9 +280,9 @@ class Scene:
         first sample of its joint trajectory); without it they come from the inverse kinematics of the hand
         poses (the nearest configuration when a pose is out of reach).
         """
-        hands = _check_poses("hand_poses", hand_poses)
+        hands = check_poses("hand_poses", hand_poses)
         b = hands.shape[0]
-        objs = None if object_poses is None else _check_poses("object_poses", object_poses, b)
+        objs = None if object_poses is None else check_poses("object_poses", object_poses, b)
         joints = None if self.arm is None else self._arm_qpos(hands, arm_qpos)
         data = mujoco.MjData(self.model)
         spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
@@ -329,7 +333,7 @@ def build_scene(
         obj = resolve_object(key)
         if obj not in poses:
             raise ValueError(f"object_poses names {key!r}, which is not in this scene's objects {names}")
-        poses[obj] = _check_pose(f"object_poses[{key!r}]", pose)
+        poses[obj] = check_pose(f"object_poses[{key!r}]", pose)
     spec = _make_spec(name, names, poses, scene)
     model = spec.compile()
     return _describe(model, name, names, poses, scene)
@@ -382,7 +386,7 @@ def _add_table(spec: mujoco.MjSpec) -> None:
     spec.worldbody.add_geom(
         name=TABLE_GEOM,
         type=mujoco.mjtGeom.mjGEOM_PLANE,
-        size=[0.8, 0.8, 0.05],
+        size=[TABLE_HALF, TABLE_HALF, 0.05],
         rgba=[0.55, 0.45, 0.35, 1.0],
         contype=_WORLD_CONTYPE,
         conaffinity=_WORLD_CONAFFINITY,
@@ -390,7 +394,7 @@ def _add_table(spec: mujoco.MjSpec) -> None:
     spec.worldbody.add_geom(
         name="table_body",
         type=mujoco.mjtGeom.mjGEOM_BOX,
-        size=[0.8, 0.8, 0.02],
+        size=[TABLE_HALF, TABLE_HALF, 0.02],
         pos=[0.0, 0.0, -0.0205],
         rgba=[0.45, 0.36, 0.28, 1.0],
         contype=0,
@@ -650,23 +654,3 @@ def _describe(
 def _set_free_pose(data: mujoco.MjData, adr: int, pose: Array) -> None:
     data.qpos[adr : adr + 3] = pose[:3]
     data.qpos[adr + 3 : adr + 7] = frames.euler_to_quat(pose[3:6])
-
-
-def _check_pose(name: str, pose: ArrayLike) -> Array:
-    a = np.asarray(pose, dtype=float)
-    if a.shape != (6,):
-        raise ValueError(f"{name} must be a 6-D pose (x, y, z, roll, pitch, yaw), got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} contains NaN or infinite values")
-    return a
-
-
-def _check_poses(name: str, poses: ArrayLike, batch: int | None = None) -> Array:
-    a = np.asarray(poses, dtype=float)
-    if a.ndim != 2 or a.shape[1] != 6:
-        raise ValueError(f"{name} must have shape (B, 6), got {a.shape}")
-    if batch is not None and a.shape[0] != batch:
-        raise ValueError(f"{name} must have {batch} rows to match the batch, got {a.shape[0]}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} contains NaN or infinite values")
-    return a

@@ -97,7 +97,12 @@ pytestmark = [
 ]
 
 DECODE_REASONS = frozenset(Reason) - {Reason.UNENCODABLE}
-INTAKE_REASONS = frozenset(r.value for r in DECODE_REASONS) | {"bad_key", "id_mismatch", "bad_dmp"}
+INTAKE_REASONS = frozenset(r.value for r in DECODE_REASONS) | {
+    "bad_key",
+    "id_mismatch",
+    "bad_dmp",
+    "bad_pose",
+}
 UPLINK_REASONS = frozenset(r.value for r in DECODE_REASONS) | {"bad_key", "id_mismatch"}
 
 

@@ -23,6 +23,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from avatar_station.learning.task import GoalBounds, TaskResult
 from common.dmp import N_DIMS, Dmp, fit
+from common.workspace import check_pose
 
 Array = NDArray[np.float64]
 
@@ -34,10 +35,8 @@ def minimum_jerk_demo(
     start: ArrayLike = DEMO_START, goal: ArrayLike = DEMO_GOAL, duration: float = 1.0, dt: float = 0.01
 ) -> tuple[Array, Array]:
     """``(times (N,), poses (N, 6))`` of a minimum-jerk movement from ``start`` to ``goal``."""
-    y0 = np.asarray(start, dtype=float)
-    g = np.asarray(goal, dtype=float)
-    if y0.shape != (N_DIMS,) or g.shape != (N_DIMS,):
-        raise ValueError(f"start and goal must be 6-D poses, got shapes {y0.shape} and {g.shape}")
+    y0 = check_pose("start", start)
+    g = check_pose("goal", goal)
     t = np.linspace(0.0, duration, max(round(duration / dt), 1) + 1)
     s = t / duration
     return t, y0 + np.outer(10 * s**3 - 15 * s**4 + 6 * s**5, g - y0)
