@@ -12,7 +12,7 @@
     [http]
     host = "127.0.0.1"                 # loopback by default; another address needs a token
     port = 8470
-    token = ""                         # bearer token for state-changing endpoints
+    token = ""                         # bearer token for state-changing endpoints ("": generated per run)
 
     [farm]                             # the robot farm (avatar_station.farm.config.FarmConfig)
     workers = 2                        # simulation workers (process backend: 0 simulates in this process)
@@ -22,7 +22,7 @@
 
     [world]                            # the simulated remote world (stands in for the robot)
     scene = "floating"
-    shift = [0.0, 0.0]                 # the object moves this far (m) during each job's delay
+    shift = [0.0, 0.0]                 # each job's object moves this far (m) from its resting pose
     perception_error = 0.0             # the avatar perceives the object this far off (m) ...
     perception_seed = 0                # ... in a horizontal direction drawn from this seed
     uncertainty = 0.03                 # perception uncertainty the avatar assumes when it learns (m)
@@ -44,6 +44,7 @@ from pydantic import AliasChoices, BaseModel, ConfigDict, Field, model_validator
 from avatar_station.farm.config import FarmConfig
 from common.service import HttpSettings
 from common.vocabulary import DEFAULT_SCENE, SceneName, WorldName
+from common.workspace import TABLE_HALF
 from common.zenoh_config import AVATAR_ENDPOINT, ZenohSettings
 
 
@@ -68,7 +69,9 @@ class WorldSettings(BaseModel):
 
     scene: SceneName = DEFAULT_SCENE
     shift: tuple[float, float] = (0.0, 0.0)
-    """Metres the job's object moves (x, y) between the demonstration and the job's arrival."""
+    """Metres the job's object moves (x, y) from its resting pose when the job arrives ("during the
+    delay"); it goes back to rest when the job ends, so every job sees the same move and nothing a job
+    sends changes what a later one meets (``avatar_station.robot``)."""
     shift_yaw: Annotated[float, Field(ge=-3.2, le=3.2)] = 0.0
     perception_error: Annotated[float, Field(ge=0.0, le=0.5)] = 0.0
     perception_seed: Annotated[int, Field(ge=0, lt=2**63)] = 0
@@ -81,8 +84,8 @@ class WorldSettings(BaseModel):
 
     @model_validator(mode="after")
     def _finite_shift(self) -> WorldSettings:
-        if any(abs(v) > 2.0 for v in self.shift):
-            raise ValueError("world.shift beyond 2 m moves the object off the table")
+        if any(abs(v) > 2 * TABLE_HALF for v in self.shift):
+            raise ValueError(f"world.shift beyond {2 * TABLE_HALF:g} m moves every object off the table")
         return self
 
 

@@ -11,6 +11,8 @@
 3. **Learn** if that fails (``learning``, still :meth:`~Pipeline._plan`): the learning loop on the farm
    in the attempt's world; every update is checkpointed and published. The plan is recorded as the job's
    next attempt (:meth:`~Pipeline._record_plan`).
+   A grasp out of the arm's reach is not learned: the job fails at once as ``out of reach``, with the
+   IK residual (:mod:`avatar_station.reach`).
 4. **Guard** (:meth:`~Pipeline._guard`): the trajectory to deploy must pass the safety envelope.
 5. **Deploy** (``deploying``, :meth:`~Pipeline._deploy`) on the robot. A failed deployment is not the
    end (:meth:`~Pipeline._replan`): the next attempt learns in the re-plan world (by default ``true``,
@@ -38,6 +40,7 @@ from avatar_station.config import FarmSettings, PipelineSettings, WorldSettings
 from avatar_station.farm import Evaluator, open_evaluator
 from avatar_station.grasp_task import GraspLearning, GraspPlan, GraspSetup, PerceptionUncertainty, learn_grasp
 from avatar_station.learning import LearningLoop, UpdateReport
+from avatar_station.reach import check_job
 from avatar_station.robot import RobotInterface
 from avatar_station.safety import SafetyReport, check_deployment
 from avatar_station.store import JobRecord, JobStore
@@ -174,6 +177,7 @@ class Pipeline:
             log.error("job %s failed with an internal error:\n%s", job_id, traceback.format_exc())
             self._change(job_id, state=JobState.FAILED, error=f"internal error: {type(exc).__name__}: {exc}")
         finally:
+            self.robot.end_job()  # the simulated world goes back to rest: no job changes the next one's
             with self._lock:
                 self.running, self._stop = None, None
 
@@ -201,6 +205,18 @@ class Pipeline:
         setup = self._grasp_setup(rec, job)
         attempts = list(rec.summary.attempts)
         max_attempts = min(job.request.task.max_attempts, self.settings.max_attempts)
+        reach = check_job(self.world.scene, job.received, setup)  # an unreachable grasp is not learned
+        if not reach.ok:
+            self._finish(
+                job,
+                JobState.FAILED,
+                attempts,
+                self._timings(rec),
+                error=reach.reason,
+                reason="out of reach",
+                ik_grasp_error=reach.residual,
+            )
+            return
         while len(attempts) < max_attempts:
             plan = self._plan(job, setup, attempts)
             attempt, timings = self._record_plan(job, plan, len(attempts))

@@ -4,9 +4,13 @@
 system sees the objects, and executing a checked trajectory. :class:`SimulatedRobot` stands in for the
 robot and its world here (DESIGN §2, §7):
 
-- the **true** object poses are the scene's defaults, except that a job's target object moves by the
-  configured ``shift`` (and ``shift_yaw``) between the demonstration and the job's arrival — the object
-  "moved during the delay";
+- the **true** object poses are the scene's resting poses (its defaults). When a job begins, its target
+  object moves from *its resting pose* by the configured ``shift`` (and ``shift_yaw``) — the object
+  "moved during the delay" — and when the job ends every object is put back to rest. So every job meets
+  the same world whatever earlier jobs sent: the pose a job *claims* for the object (its demonstration's
+  ``object_pose``) never moves the simulated world, a bad job cannot poison the next one, and shifts do
+  not add up from job to job. The world does not drift; a drift would have to be configured, and there
+  is no such setting (``WorldSettings``);
 - **perception** reports the true pose plus a fixed horizontal error of ``perception_error`` metres in a
   direction drawn once from ``perception_seed`` (the paper's uncertainty magnitude), plus optional fresh
   noise at every look;
@@ -65,7 +69,12 @@ class RobotInterface(Protocol):
         ...
 
     def begin_job(self, target: str, demo_pose: ArrayLike) -> None:
-        """A job for ``target`` arrived (a simulated world may move the object here)."""
+        """A job for ``target`` arrived (a simulated world may move the object here; ``demo_pose`` is the
+        pose the job claims, for a driver's information, never where the world puts anything)."""
+        ...
+
+    def end_job(self) -> None:
+        """The running job is over, whatever its outcome (a simulated world resets here)."""
         ...
 
     def perceive(self, target: str) -> Array:
@@ -93,7 +102,8 @@ class SimulatedRobot:
     def __init__(self, settings: WorldSettings) -> None:
         self.settings = settings
         self._lock = threading.Lock()
-        self._true = {name: spec.default_pose.copy() for name, spec in OBJECTS.items()}
+        self._rest = {name: spec.default_pose.copy() for name, spec in OBJECTS.items()}
+        self._true = {name: pose.copy() for name, pose in self._rest.items()}
         angle = float(np.random.default_rng(settings.perception_seed).uniform(0.0, 2.0 * math.pi))
         self.error_direction = angle
         self._error = settings.perception_error * np.array([math.cos(angle), math.sin(angle)])
@@ -105,16 +115,20 @@ class SimulatedRobot:
         return DEFAULT_HAND_POSE.copy()
 
     def begin_job(self, target: str, demo_pose: ArrayLike) -> None:
+        """Every object at rest, then ``target`` moved from its resting pose by ``shift``/``shift_yaw``.
+        ``demo_pose`` is ignored on purpose (module docstring): a job's input never moves the world."""
         name = resolve_object(target)
-        shift = np.asarray(self.settings.shift, dtype=float)
-        if not np.any(shift) and self.settings.shift_yaw == 0.0:
-            return
-        pose = np.asarray(demo_pose, dtype=float).copy()
-        pose[:2] += shift
-        pose[2] = OBJECTS[name].rest_height
+        pose = self._rest[name].copy()
+        pose[:2] += np.asarray(self.settings.shift, dtype=float)
         pose[5] += self.settings.shift_yaw
         with self._lock:
+            self._true = {n: p.copy() for n, p in self._rest.items()}
             self._true[name] = pose
+
+    def end_job(self) -> None:
+        """Every object back to its resting pose."""
+        with self._lock:
+            self._true = {n: p.copy() for n, p in self._rest.items()}
 
     def true_pose(self, target: str) -> Array:
         with self._lock:

@@ -184,6 +184,8 @@ class JobSummary(Record):
     decoded_goal: list[float] | None = None
     dmp_only_success: bool | None = None
     """Whether the decoded DMP alone grasps on the robot (a dry run, when the robot can do one)."""
+    ik_grasp_error: float | None = None
+    """The arm's inverse-kinematics residual at the grasp (m), when the job failed as out of reach."""
     # Learning, summed over attempts.
     attempt: int | None = None
     """The attempt now learning."""

@@ -52,6 +52,9 @@ def test_a_scenario_on_the_arm_fails_a_grasp_that_the_floating_hand_makes() -> N
     assert state == "succeeded" and summary["dmp_only_success"] is True, summary.get("error")
     state, summary = summaries["arm"]
     assert state == "failed" and summary["dmp_only_success"] is False, summary.get("error")
+    # out of the arm's reach: refused before any learning, with the IK residual (avatar_station.reach)
+    assert summary["reason"] == "out of reach" and summary["ik_grasp_error"] > 0.05, summary.get("error")
+    assert summary.get("updates", 0) == 0
 
 
 def test_a_box_moved_40_cm_is_deployed_through_the_safety_envelope() -> None:
@@ -68,3 +71,53 @@ def test_a_box_moved_40_cm_is_deployed_through_the_safety_envelope() -> None:
     assert view["result"]["state"] == "succeeded", summary.get("error")
     safety = summary["attempts"][0]["safety"]
     assert safety["ok"] and safety["peaks"]["acceleration"] < 10.0
+
+
+def test_a_jobs_claimed_pose_never_moves_the_world_and_shifts_do_not_add_up() -> None:
+    """Found: the simulated world moved the object relative to the pose each job *claimed*, so a job with
+    an object at 1e300 put the box there for every later job, and the same job's shift compounded job
+    after job. Now each job's object moves from its resting pose, and goes back when the job ends."""
+    rest = OBJECTS["box"].default_pose
+    moved = rest + np.array([0.10, 0.05, 0.0, 0.0, 0.0, 0.2])
+    robot = SimulatedRobot(WorldSettings(shift=(0.10, 0.05), shift_yaw=0.2))
+    try:
+        for claimed in (rest, np.array([1e300, -7.0, 3.0, 0.0, 0.0, 9.0]), rest, moved, rest):
+            robot.begin_job("box", claimed)
+            np.testing.assert_allclose(robot.true_pose("box"), moved)
+            np.testing.assert_allclose(robot.true_pose("cylinder"), OBJECTS["cylinder"].default_pose)
+            robot.end_job()
+            np.testing.assert_allclose(robot.true_pose("box"), rest)
+        robot.begin_job("cylinder", rest)  # another object's job: the box stays at rest
+        np.testing.assert_allclose(robot.true_pose("box"), rest)
+        robot.end_job()
+    finally:
+        robot.close()
+
+
+def test_every_job_through_the_daemons_meets_the_same_world() -> None:
+    """The same demonstration three times, with an odd (but valid) one in between, through the real
+    daemons with ``world.shift`` set: every job's object is in the same place and the first and last
+    jobs end the same way."""
+    rest = [float(v) for v in OBJECTS["box"].default_pose]
+    odd = [0.6, -0.6, rest[2], 0.0, 0.0, 0.5]
+    summaries = []
+    stack = Stack(RunOptions("lan", shift=(0.10, 0.05), workers=0, quiet=True))
+    try:
+        with stack:
+            for pose in (rest, odd, rest):
+                job_id = stack.submit("box", seed=0, object_pose=pose, max_attempts=1)["job_id"]
+                stack.follow(job_id, timeout=180)
+                summaries.append(stack.avatar_job(job_id)["summary"])
+    finally:
+        stack.cleanup()
+    expected = np.array(rest) + np.array([0.10, 0.05, 0.0, 0.0, 0.0, 0.0])
+    for s in summaries:
+        np.testing.assert_allclose(s["true_pose"], expected, atol=1e-12)
+        np.testing.assert_allclose(s["perceived_pose"], expected, atol=1e-12)
+    first, last = summaries[0], summaries[2]
+    assert first["dmp_only_success"] is last["dmp_only_success"] is True
+    assert (first["updates"], first["success"], first["fingers"]) == (
+        last["updates"],
+        last["success"],
+        last["fingers"],
+    )

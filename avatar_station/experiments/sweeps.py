@@ -27,6 +27,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
+from avatar_station.reach import OUT_OF_REACH
 from common.vocabulary import LEARNERS, OBJECT_KINDS
 
 SWEEPS: tuple[str, ...] = ("shift", "uncertainty", "curve")
@@ -38,7 +39,7 @@ DEFAULT_GOAL_STD = 0.04  # GraspLearning's default goal exploration (m)
 UNCERTAINTY_LEARNER = "pi2"  # the paper's uncertainty experiment: PI² with shape and goal learning
 CURVE_CONDITION = ("cylinder", "y", 0.40)  # the curve's object and shift: the DMP alone knocks it over
 UNCERTAINTY_TARGET = "box"
-UNREACHABLE = 0.04
+UNREACHABLE = OUT_OF_REACH  # 0.04
 """m: a DMP-alone grasp whose inverse-kinematics residual at the grasp exceeds this is out of reach for
 learning (the learned goal moves at most 2 cm in x and y from the decoded one, ``MIN_XY_BOUND``)."""
 
