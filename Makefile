@@ -39,6 +39,7 @@ bench: $(STAMP)
 	$(PY) bench/farm.py
 	$(PY) bench/netem.py
 	$(PY) bench/haptics.py
+	$(PY) bench/upload.py
 
 # A reduced sweep of the paper's experiments (under 20 minutes on 2 cores); experiments-full runs the whole one.
 experiments: $(STAMP)

@@ -16,6 +16,11 @@ opened in :meth:`AvatarDaemon.start`, closed in :meth:`AvatarDaemon.close`, supe
 
 Every change to a job is written to the job store first and published on the downlink second, so what the
 operator has seen is always something the store holds.
+
+The store's folder is the daemon's state folder: an exclusive lock on the store is taken before it is
+opened (a second avatar on the same store refuses to start, :mod:`common.store_lock`), MuJoCo's warnings
+log goes there (:mod:`common.mujoco_log`), and so does this run's HTTP token when none is configured
+(:func:`common.service.http_token`).
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 from avatar_station.api import create_app
 from avatar_station.config import AvatarConfig
@@ -36,8 +42,11 @@ from avatar_station.store import JobRecord, JobStore
 from common import keys
 from common.custody import Outbox
 from common.messages import JobAck, JobCancel, JobResult, JobState, JobStatus, ResultAck, WorldState
+from common.mujoco_log import LOG_NAME, reset_log, route_log
 from common.records import FarmView, Health, JobSummary, LinkView, PeerView, Timings
+from common.service import http_token
 from common.station import Refusal, Station
+from common.store_lock import StoreLock
 from common.transport import Received
 
 log = logging.getLogger(__name__)
@@ -64,7 +73,10 @@ class AvatarDaemon(Station):
             clock=clock,
         )
         self.config = config
+        self.state_dir = Path(config.store).absolute().parent
+        self.store_lock = StoreLock(config.store, "avatar station").acquire()  # before the store opens
         self.store = JobStore(config.store)
+        self.token_file: Path | None = None  # this run's generated HTTP token, if none is configured
         self.robot: RobotInterface = robot or SimulatedRobot(config.world)
         self.renderer = JobRenderer(self.store, config.world.scene)
         self.rejections_by_reason: dict[str, int] = {}
@@ -94,13 +106,17 @@ class AvatarDaemon(Station):
 
     def start(self) -> AvatarDaemon:
         cfg = self.config
+        route_log(self.state_dir / LOG_NAME)  # before the farm: its workers inherit where the log goes
         # Worker processes first: they are spawned, but nothing should start while sessions open.
         self.pipeline = self.new_pipeline().start()
         for rec in self.store.unacknowledged_results():
             self.results.add(rec.job_id, rec.job_id, self.clock())
         self.open_link(cfg.zenoh)
         self.spawn("pipeline", self._pipeline_loop)
-        http = self.serve_http(create_app(self, cfg.http.token), cfg.http)
+        token_file = self.state_dir / f"{cfg.site}-http.token"
+        token, generated = http_token(cfg.http, token_file)
+        self.token_file = token_file if generated else None
+        http = self.serve_http(create_app(self, token), cfg.http)
         log.info(
             "avatar station up: Zenoh %s, HTTP %s:%d, store %s, %d farm workers",
             cfg.zenoh.listen or cfg.zenoh.connect,
@@ -122,6 +138,10 @@ class AvatarDaemon(Station):
             self.pipeline.close()
         self.robot.close()
         self.store.close()
+        if self.token_file is not None:
+            self.token_file.unlink(missing_ok=True)
+        reset_log()
+        self.store_lock.release()
         log.info("avatar station stopped")
 
     # ------------------------------------------------------------------ intake
@@ -293,6 +313,7 @@ class AvatarDaemon(Station):
                     self._wake.wait(timeout=1.0)
                 continue
             self.pipeline.run(pending[0].job_id)
+            self.publish_world()  # the world is back at rest: the operator's model follows at once
 
     # ------------------------------------------------------------------ timers
     def _resend_results(self) -> None:

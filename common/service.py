@@ -14,6 +14,7 @@ import hmac
 import ipaddress
 import logging
 import os
+import secrets
 import signal
 import sys
 import threading
@@ -46,7 +47,8 @@ class HttpSettings(BaseModel):
     """Where a daemon serves HTTP, and the bearer token of its state-changing endpoints.
 
     Loopback by default. A daemon refuses to start on any other address without a token: endpoints that
-    change state must never be open to a network by accident.
+    change state must never be open to a network by accident. On loopback without a configured token the
+    daemon makes one for the run (:func:`http_token`): every state-changing request needs a token, always.
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -54,7 +56,8 @@ class HttpSettings(BaseModel):
     host: str = "127.0.0.1"
     port: Annotated[int, Field(ge=0, le=65535)] = 0
     token: str = ""
-    """Bearer token for endpoints that change state; without one they are disabled."""
+    """Bearer token for endpoints that change state; empty: a fresh one is generated at each start
+    (loopback only), logged and written to the daemon's state folder (:func:`http_token`)."""
 
     @model_validator(mode="after")
     def _exposure(self) -> HttpSettings:
@@ -64,6 +67,31 @@ class HttpSettings(BaseModel):
                 "endpoints are not open to the network"
             )
         return self
+
+
+def http_token(settings: HttpSettings, token_file: Path) -> tuple[str, bool]:
+    """The bearer token of a daemon's state-changing endpoints, and whether it was generated.
+
+    The configured ``http.token`` if there is one. Otherwise (only possible on loopback) a random token for
+    this run, written to ``token_file`` (mode 0600, for scripts: ``curl -H "Authorization: Bearer $(cat
+    FILE)"``) and logged at start. Why not "no token on loopback": every local process and every web page
+    the operator's browser opens can reach loopback, and a page can POST a multipart form to it; a token
+    it cannot know stops that, while a person at the console reads it from the log or the file."""
+    if settings.token:
+        return settings.token, False
+    token = secrets.token_urlsafe(24)
+    token_file.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(token_file, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(token + "\n")
+    os.chmod(token_file, 0o600)  # an existing file keeps its mode through O_CREAT
+    log.warning(
+        "no http.token configured: the token of this run is %s (also in %s); state-changing requests "
+        "need 'Authorization: Bearer <token>'",
+        token,
+        token_file,
+    )
+    return token, True
 
 
 def bearer_guard(token: str) -> Callable[[str | None], None]:
@@ -208,7 +236,9 @@ def run_daemon(
     stop = threading.Event()
     install_signal_handlers(stop)
     try:
-        daemon = make(config)  # opens the station's store: a store of a newer build is refused here
+        # opens the station's store: a store of a newer build, or one another daemon holds
+        # (common.store_lock), is refused here
+        daemon = make(config)
     except Exception as exc:
         log.error("%s could not start: %s", prog, exc)
         return 1

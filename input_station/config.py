@@ -13,7 +13,7 @@
     [http]
     host = "127.0.0.1"
     port = 8460
-    token = ""                         # bearer token for uploads and cancels (without one they are refused)
+    token = ""                         # bearer token for uploads and cancels ("": one is generated per run)
 
     [task]                             # default task settings of new jobs (common.messages.TaskSettings)
     learner = "pi2"

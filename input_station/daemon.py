@@ -14,6 +14,11 @@ Threads (the shared station machinery, :class:`common.station.Station`, supervis
 queue; an intake thread dispatches each sample on its key's kind, decoded and checked once
 (:func:`common.station.decode_sample`); a timer thread re-sends and beats; uvicorn serves
 :mod:`input_station.api` in its own thread.
+
+The store's folder is the daemon's state folder: the store is locked before it opens (one input station
+per job book, :mod:`common.store_lock`), MuJoCo's warnings log and this run's generated HTTP token (when
+none is configured, :func:`common.service.http_token`) go there. Uploads are parsed and encoded in a
+process of their own (:class:`input_station.uploads.UploadWorker`).
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -39,8 +45,12 @@ from common.messages import (
     TaskSettings,
     WorldState,
 )
+from common.mujoco_log import LOG_NAME, reset_log, route_log
 from common.operator import Demonstration
+from common.scene import OBJECTS
+from common.service import http_token
 from common.station import Refusal, Station
+from common.store_lock import StoreLock
 from common.transport import Received
 from input_station.api import create_app
 from input_station.config import InputConfig
@@ -48,6 +58,7 @@ from input_station.demos import encode_job
 from input_station.haptics import DeviceStream
 from input_station.local_model import LocalModel
 from input_station.store import InputJob, InputStore
+from input_station.uploads import UploadWorker, decode_prepared
 
 log = logging.getLogger(__name__)
 
@@ -77,10 +88,14 @@ class InputDaemon(Station):
             clock=clock,
         )
         self.config = config
+        self.state_dir = Path(config.store).absolute().parent
+        self.store_lock = StoreLock(config.store, "input station").acquire()  # before the store opens
         self.store = InputStore(config.store, clock=clock)
+        self.token_file: Path | None = None  # this run's generated HTTP token, if none is configured
         self.model = LocalModel(clock=clock)
         self.outbox: Outbox[str] = Outbox(expected_delay=config.expected_delay)
         self.device: DeviceStream | None = None  # the haptic device stream (input_station.haptics)
+        self.uploads = UploadWorker()  # uploads are parsed in a process of their own
         self.route(keys.Kind.JOB_ACK, JobAck, self._on_ack)
         self.route(keys.Kind.JOB_STATUS, JobStatus, self._on_status)
         self.route(keys.Kind.JOB_RESULT, JobResult, self._on_result)
@@ -90,6 +105,8 @@ class InputDaemon(Station):
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> InputDaemon:
         cfg = self.config
+        route_log(self.state_dir / LOG_NAME)
+        self.uploads.warm()
         now = self.clock()
         for job_id in self.store.unacknowledged():
             with self._lock:
@@ -97,7 +114,10 @@ class InputDaemon(Station):
         transport = self.open_link(cfg.zenoh)
         if cfg.device.enabled:
             self.device = DeviceStream(self, cfg.device).start(transport.session)
-        http = self.serve_http(create_app(self, cfg.http.token, cfg.task), cfg.http)
+        token_file = self.state_dir / f"{cfg.site}-http.token"
+        token, generated = http_token(cfg.http, token_file)
+        self.token_file = token_file if generated else None
+        http = self.serve_http(create_app(self, token, cfg.task), cfg.http)
         log.info(
             "input station up: Zenoh %s, HTTP %s:%d",
             cfg.zenoh.listen or cfg.zenoh.connect,
@@ -108,7 +128,12 @@ class InputDaemon(Station):
 
     def close(self) -> None:
         self.close_link(unlink=[self.device.close] if self.device is not None else [])
+        self.uploads.close()
         self.store.close()
+        if self.token_file is not None:
+            self.token_file.unlink(missing_ok=True)
+        reset_log()
+        self.store_lock.release()
         log.info("input station stopped")
 
     # ------------------------------------------------------------------ jobs out
@@ -127,6 +152,20 @@ class InputDaemon(Station):
             demo, object_kind, pose, task=task or self.config.task, n_basis=self.config.n_basis
         )
         return self.submit_request(request, raw_bytes=int(demo.times.size * 8 * 8), source=source)
+
+    def submit_upload(
+        self, content_type: str, body: Path, object_kind: str | None, learner: str | None, task: TaskSettings
+    ) -> InputJob:
+        """An uploaded body in a file (JSON, CSV, NPZ or a multipart form), parsed and encoded in the upload
+        process against the local model's poses, then stored and sent (``input_station.uploads.Refused``
+        if it is unusable)."""
+        poses = {name: [float(v) for v in self.model.pose(name)] for name in OBJECTS}
+        prepared = self.uploads.prepare(
+            content_type, body, object_kind, learner, task, poses, self.config.n_basis
+        )
+        return self.submit_request(
+            decode_prepared(prepared), raw_bytes=prepared.raw_bytes, source=prepared.source
+        )
 
     def submit_request(self, request: JobRequest, *, raw_bytes: int = 0, source: str = "api") -> InputJob:
         data = codec.encode(request, max_size=self.config.max_message_size)
