@@ -21,6 +21,10 @@ on the 7-DoF arm, whose reach and joint limits make large shifts fail too.
 The report's ``timeline`` is seconds from the moment the demonstration is submitted (all daemons run on
 this machine's clock): ``demo_sent`` (the input station sent it), ``received_at_avatar``, ``plan_ready``,
 ``deployed``, ``result_at_input``. ``one_way_delay_s`` is the mean uplink delay the relay measured.
+
+A scenario with outage windows (``haptics2-outage``) is a test of custody: its report's ``outage`` says how
+many samples the windows dropped in each direction and when an anchored window opened, and a run whose
+outage dropped nothing (it never touched the job's traffic) fails (exit 1), whatever the job did.
 """
 
 from __future__ import annotations
@@ -319,7 +323,8 @@ class Stack:
         self.scenario = load_scenario(opts.scenario)
         self.delay = self.scenario.one_way_delay
         self._tmp = tempfile.TemporaryDirectory(prefix="mmt-run-") if opts.keep is None else None
-        self.workdir = Path(self._tmp.name) if self._tmp else Path(opts.keep)  # type: ignore[arg-type]
+        # Absolute: the daemons run with the work folder as their cwd and read their configs by these paths.
+        self.workdir = Path(self._tmp.name) if self._tmp else Path(opts.keep).absolute()  # type: ignore[arg-type]
         self.workdir.mkdir(parents=True, exist_ok=True)
         self.daemons: Daemons | None = None
         self.layout: Layout | None = None
@@ -441,6 +446,7 @@ def run_scenario(opts: RunOptions) -> dict[str, Any]:
     finally:
         stack.cleanup()
     report = build_report(opts, job_id, job, avatar_job, relay_stats, t0, stack.exit_codes)
+    report["outage"] = outage_report(stack.scenario.outages, relay_stats)
     if opts.report is not None:
         opts.report.parent.mkdir(parents=True, exist_ok=True)
         opts.report.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
@@ -510,6 +516,21 @@ def build_report(
     }
 
 
+def outage_report(outages: Sequence[Any], relay_stats: dict[str, Any] | None) -> dict[str, Any] | None:
+    """What a scenario's outage windows did: samples dropped per direction, the anchors of windows that
+    count from a key's first message, and whether they touched traffic at all (``None``: no outage)."""
+    if not outages:
+        return None
+    stats = relay_stats or {}
+    dropped = {d: int(stats.get(d, {}).get("dropped_by", {}).get("outage", 0)) for d in ("up", "down")}
+    return {
+        "windows": [o.model_dump() for o in outages],
+        "anchors": stats.get("outage_anchors", {}),
+        "dropped": {**dropped, "total": dropped["up"] + dropped["down"]},
+        "touched_traffic": dropped["up"] + dropped["down"] > 0,
+    }
+
+
 def summary(report: dict[str, Any]) -> str:
     t = report["timeline"]
     delay = report["one_way_delay_s"]
@@ -539,6 +560,13 @@ def summary(report: dict[str, Any]) -> str:
         + "  result at input "
         + fmt(t["result_at_input"]),
     ]
+    outage = report.get("outage")
+    if outage is not None:
+        d = outage["dropped"]
+        lines.append(
+            f"  outage: {d['total']} samples dropped (up {d['up']}, down {d['down']})"
+            + ("" if outage["touched_traffic"] else ": the outage never touched traffic, the run FAILS")
+        )
     if report.get("error"):
         lines.append(f"  error: {report['error']}")
     return "\n".join(lines)
@@ -551,27 +579,63 @@ def _parser() -> argparse.ArgumentParser:
     )
     sub = p.add_subparsers(dest="command", required=True)
     sub.add_parser("list", help="the named delay scenarios")
-    r = sub.add_parser("run", help="run one scenario end to end")
-    r.add_argument("name")
-    r.add_argument("--object", choices=OBJECT_KINDS.names(), default="box")
-    r.add_argument("--shift", nargs=2, type=float, metavar=("DX", "DY"), default=(0.0, 0.0))
-    r.add_argument("--uncertainty", type=float, default=0.0, metavar="M")
+    r = sub.add_parser(
+        "run",
+        help="run one scenario end to end",
+        description="Start the three daemons on free loopback ports (or attach to running ones), submit one "
+        "scripted demonstration, follow the job to its result, write a report.",
+    )
+    r.add_argument("name", help="a named scenario (mmt-scenario list) or a scenario TOML file")
+    r.add_argument(
+        "--object", choices=OBJECT_KINDS.names(), default="box", help="what to grasp (default box)"
+    )
+    r.add_argument(
+        "--shift",
+        nargs=2,
+        type=float,
+        metavar=("DX", "DY"),
+        default=(0.0, 0.0),
+        help="metres the object moves from its resting pose during the delay (default 0 0)",
+    )
+    r.add_argument(
+        "--uncertainty",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="metres off the avatar perceives the object, in a direction drawn from --seed (0 to 0.5)",
+    )
     r.add_argument(
         "--scene",
         choices=SCENE_KINDS.names(),
         default=DEFAULT_SCENE,
         help="the avatar's hand, alone or on an arm",
     )
-    r.add_argument("--learner", choices=LEARNERS.names(), default=DEFAULT_LEARNER)
-    r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--report", type=Path)
+    r.add_argument(
+        "--learner",
+        choices=LEARNERS.names(),
+        default=DEFAULT_LEARNER,
+        help=f"the policy-search learner used when the DMP alone would fail (default {DEFAULT_LEARNER})",
+    )
+    r.add_argument("--seed", type=int, default=0, help="seeds the perception error, learning and the link")
+    r.add_argument("--report", type=Path, help="write the JSON report to this file")
     r.add_argument("--workers", type=int, default=2, help="farm worker processes at the avatar")
     r.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT, help="seconds the job may take")
-    r.add_argument("--keep", type=Path, help="keep configs, stores and logs in this folder")
+    r.add_argument(
+        "--keep", type=Path, help="keep configs, stores and logs in this folder (relative paths are fine)"
+    )
     r.add_argument("--attach", action="store_true", help="use running daemons instead of starting them")
-    r.add_argument("--input-url", default="http://127.0.0.1:8460")
-    r.add_argument("--avatar-url", default="http://127.0.0.1:8470")
-    r.add_argument("--token", default=os.environ.get("MMT_TOKEN", ""), help="bearer token (or MMT_TOKEN)")
+    r.add_argument(
+        "--input-url", default="http://127.0.0.1:8460", help="with --attach: the input station's HTTP API"
+    )
+    r.add_argument(
+        "--avatar-url", default="http://127.0.0.1:8470", help="with --attach: the avatar station's HTTP API"
+    )
+    r.add_argument(
+        "--token",
+        default=os.environ.get("MMT_TOKEN", ""),
+        help="with --attach: the input station's bearer token (or MMT_TOKEN; a station without a "
+        "configured token prints the one it generated and writes it to <state folder>/input-http.token)",
+    )
     return p
 
 
@@ -611,5 +675,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         report = run_scenario(opts)
     except ScenarioError as exc:
         print(f"mmt-scenario: {exc}", file=sys.stderr)
+        return 1
+    return exit_code(report)
+
+
+def exit_code(report: dict[str, Any]) -> int:
+    """0 for a run that succeeded and whose faults (outages) touched traffic, else 1 (said on stderr)."""
+    outage = report.get("outage")
+    if outage is not None and not outage["touched_traffic"]:
+        print(
+            "mmt-scenario: the scenario's outage dropped no sample: its fault was not tested", file=sys.stderr
+        )
         return 1
     return 0 if report["status"] == "succeeded" else 1

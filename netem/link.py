@@ -4,7 +4,10 @@
 its size, and returns a :class:`Transmission`: the delivery times of the copies to send (none if lost).
 Each message goes through, in order:
 
-1. **outage**: sent during loss of signal → lost (``dropped = "outage"``);
+1. **outage**: sent during loss of signal → lost (``dropped = "outage"``); an outage anchored on a key
+   pattern (``Outage.after``) counts its window from the anchor's time in ``anchors`` (link time of the
+   first message on a matching key, shared by both directions' models and kept by the relay's
+   :class:`~netem.scenario.LinkSet`), and is inactive until the anchor is set;
 2. **loss**: Bernoulli or Gilbert–Elliott (``"loss"``);
 3. **duplication**: with probability ``duplicate`` a second copy is made; each copy then goes on alone;
 4. **rate**: serialisation behind earlier messages, tail drop when the queue is full (``"queue"``);
@@ -69,6 +72,7 @@ class LinkModel:
     reorder: Reorder | None = None
     rate: RateLimit | None = None
     fifo: bool = False
+    anchors: dict[str, float] = field(default_factory=dict)
     _last_in_order: float = field(default=-math.inf, init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -77,7 +81,7 @@ class LinkModel:
 
     def transmit(self, t: float, size: int) -> Transmission:
         """Send a message of ``size`` bytes that reaches the link at time ``t``."""
-        if any(o.active(t) for o in self.outages):
+        if any(self._in_outage(o, t) for o in self.outages):
             return Transmission((), dropped="outage")
         if self.loss is not None and self.loss.lost(self.rng):
             return Transmission((), dropped="loss")
@@ -99,3 +103,9 @@ class LinkModel:
         if not deliveries:
             return Transmission((), dropped="queue", duplicated=duplicated)
         return Transmission(tuple(sorted(deliveries)), duplicated=duplicated, reordered=reordered)
+
+    def _in_outage(self, outage: Outage, t: float) -> bool:
+        if outage.after is None:
+            return outage.active(t)
+        origin = self.anchors.get(outage.after)
+        return origin is not None and outage.active(t - origin)

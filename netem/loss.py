@@ -11,7 +11,10 @@ burst length (with ``loss_good = 0``, ``loss_bad = 1``).
 An :class:`Outage` is a window of link time ``[start, start + duration)``, optionally repeating every
 ``period`` seconds, during which nothing can be sent: a message that reaches the link then is lost.
 Messages already in flight when the window opens still arrive (the signal was lost, not the messages in
-space). Times are the link's own clock (seconds since the relay started).
+space). Times are the link's own clock (seconds since the relay started), or, for an outage with
+``after`` (a key pattern), seconds since the first message on a matching key reached the relay: an
+outage meant to hit a job's traffic is placed relative to that traffic, not to however long the
+stations took to start.
 """
 
 from __future__ import annotations
@@ -81,11 +84,14 @@ class GilbertElliott:
 
 @dataclass(frozen=True)
 class Outage:
-    """Loss of signal over ``[start, start + duration)`` and, with ``period``, every ``period`` after."""
+    """Loss of signal over ``[start, start + duration)`` and, with ``period``, every ``period`` after;
+    with ``after``, those times count from the first message on a key matching that pattern (before it,
+    the outage is not active)."""
 
     start: float
     duration: float
     period: float | None = None
+    after: str | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.start) and self.start >= 0):

@@ -16,7 +16,7 @@ under a lock. Each session is closed within ``close_timeout`` (:func:`common.run
 Stats. Each side answers a Zenoh query on ``mmt/netem/stats`` (``common.keys.NETEM_STATS``) with a JSON
 object (encoding ``application/json``)::
 
-    {"scenario": "haptics2", "seed": 0, "expected_delay": 0.85, "uptime": 12.5,
+    {"scenario": "haptics2", "seed": 0, "expected_delay": 0.85, "uptime": 12.5, "outage_anchors": {},
      "up":   {"received": 3, "delivered": 3, "dropped": 0, "dropped_by": {}, "duplicated": 0,
               "reordered": 0, "failed": 0, "unheard": 0, "in_flight": 0,
               "far_side_subscribers": true,
@@ -25,7 +25,10 @@ object (encoding ``application/json``)::
      "down": {…}}
 
 ``far_side_subscribers`` says whether anything on the receiving side subscribes to that direction's keys
-(until it does, Zenoh drops what the relay publishes there). :meth:`Relay.stats` returns the same dict.
+(until it does, Zenoh drops what the relay publishes there). ``outage_anchors`` maps each anchored
+outage's key pattern (``after``) to the link time of the first message on it. ``uptime`` counts from
+start to now, or to :meth:`Relay.close` once closed (the final stats a stopped relay writes).
+:meth:`Relay.stats` returns the same dict.
 """
 
 from __future__ import annotations
@@ -112,6 +115,7 @@ class Relay:
         self._supervisor = Supervisor(self._stopping, owner="relay")
         self._started = False
         self._t0 = 0.0
+        self._t_end: float | None = None  # when close() stopped the clock
         self._closed = False
 
     # ------------------------------------------------------------------ lifecycle
@@ -152,6 +156,8 @@ class Relay:
         if self._closed:
             return
         self._closed = True
+        if self._started:
+            self._t_end = self._clock()
         timeout = self.config.close_timeout if timeout is None else timeout
         self._stopping.set()
         if self._started:
@@ -180,7 +186,8 @@ class Relay:
             "scenario": self.scenario.name,
             "seed": self.config.seed,
             "expected_delay": self.scenario.one_way_delay,
-            "uptime": self._clock() - self._t0 if self._sessions else 0.0,
+            "uptime": self.uptime,
+            "outage_anchors": dict(self._links.anchors),
         }
         counters = self._stats.snapshot()
         for direction in ("up", "down"):
@@ -193,6 +200,14 @@ class Relay:
                     matching = False
             snap[direction] = counters[direction] | {"far_side_subscribers": matching}
         return snap
+
+    @property
+    def uptime(self) -> float:
+        """Seconds the relay has forwarded (to its close, once closed; 0 before it started)."""
+        if not self._started:
+            return 0.0
+        end = self._t_end if self._t_end is not None else self._clock()
+        return end - self._t0
 
     def wait_far_side(self, direction: Direction, timeout: float) -> bool:
         """Wait until the receiving side of ``direction`` has a subscriber to its keys."""
@@ -250,6 +265,7 @@ class Relay:
         if len(self._heap) >= self.config.max_in_flight:
             self._stats.refused(a.direction, "overflow")
             return
+        self._links.saw(a.key, a.t - self._t0)
         model = self._links.model_for(a.direction, a.key)
         tx = model.transmit(a.t - self._t0, a.size)
         self._stats.admitted(a.direction, tx)

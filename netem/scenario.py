@@ -18,6 +18,9 @@ A scenario file (all times in seconds, sizes in bytes)::
     reorder = { probability = 0.05, extra_delay = 0.2 }
     rate = { bytes_per_second = 125000, queue_bytes = 1000000 }
     outages = [ { start = 5.0, duration = 10.0 } ]                     # optional period = ...
+    # outages = [ { start = 0.5, duration = 10.0, after = "mmt/up/jobs/*" } ]
+    #   ``after``: the window counts from the first message on a matching key (either direction), not
+    #   from the relay's start, so it lands on that traffic however long the stations took to come up
 
     [[rules]]                     # optional per-key models, first match wins
     key = "mmt/down/world"        # Zenoh-style pattern: * one chunk, ** any number
@@ -109,11 +112,15 @@ class OutageSpec(_Spec):
     start: NonNegative
     duration: Positive
     period: Positive | None = None
+    after: str | None = None
+    """A key pattern: the window counts from the first message on a matching key (see the module doc)."""
 
     @model_validator(mode="after")
     def _period(self) -> OutageSpec:
         if self.period is not None and self.period <= self.duration:
             raise ValueError(f"period ({self.period}) must exceed duration ({self.duration})")
+        if self.after is not None:
+            keys.check_key(self.after, wildcards=True)
         return self
 
 
@@ -134,8 +141,9 @@ class LinkSpec(_Spec):
     def nominal_delay(self) -> float:
         return self.delay + self.jitter
 
-    def build(self, rng: np.random.Generator) -> LinkModel:
-        """A fresh model (its own state) drawing from ``rng``."""
+    def build(self, rng: np.random.Generator, anchors: dict[str, float] | None = None) -> LinkModel:
+        """A fresh model (its own state) drawing from ``rng``; ``anchors`` is the (shared, live) map of
+        anchored outages' origins."""
         return LinkModel(
             rng=rng,
             delay=Delay(
@@ -146,13 +154,14 @@ class LinkSpec(_Spec):
                 self.pareto_shape,
             ),
             loss=None if self.loss is None else self.loss.build(),
-            outages=tuple(Outage(o.start, o.duration, o.period) for o in self.outages),
+            outages=tuple(Outage(o.start, o.duration, o.period, o.after) for o in self.outages),
             duplicate=self.duplicate,
             reorder=None
             if self.reorder is None
             else Reorder(self.reorder.probability, self.reorder.extra_delay),
             rate=None if self.rate is None else RateLimit(self.rate.bytes_per_second, self.rate.queue_bytes),
             fifo=self.fifo,
+            anchors={} if anchors is None else anchors,
         )
 
 
@@ -179,6 +188,11 @@ class Scenario(_Spec):
         if self.expected_delay is not None:
             return self.expected_delay
         return max([self.link.nominal_delay, *(r.link.nominal_delay for r in self.rules)])
+
+    @property
+    def outages(self) -> list[OutageSpec]:
+        """Every outage of the scenario (the default link's and the rules')."""
+        return [*self.link.outages, *(o for r in self.rules for o in r.link.outages)]
 
     def rule_for(self, key: str) -> int | None:
         """Index of the first rule whose pattern includes ``key``, or ``None`` for the default link."""
@@ -217,13 +231,25 @@ class LinkSet:
     """The live link models of one relay: one per (direction, rule), created on first use.
 
     Model ``(direction d, rule i)`` draws from ``default_rng([seed, d, i + 1])`` (``i = −1`` for the
-    default link), so adding traffic on one key never changes the draws of another.
+    default link), so adding traffic on one key never changes the draws of another. :meth:`saw` is told
+    of every message first; it sets the origin of each anchored outage (``after``) at the first message
+    on a matching key, for every model at once (:attr:`anchors`).
     """
 
     def __init__(self, scenario: Scenario, seed: int) -> None:
         self.scenario = scenario
         self.seed = seed
         self._models: dict[tuple[Direction, int], LinkModel] = {}
+        self.anchors: dict[str, float] = {}
+        self._pending = sorted({o.after for o in scenario.outages if o.after is not None})
+
+    def saw(self, key: str, t: float) -> None:
+        """A message on ``key`` reached the link at link time ``t``."""
+        if not self._pending:
+            return
+        for pattern in [p for p in self._pending if keys.key_matches(p, key)]:
+            self.anchors[pattern] = t
+            self._pending.remove(pattern)
 
     def model_for(self, direction: Direction, key: str) -> LinkModel:
         rule = self.scenario.rule_for(key)
@@ -232,5 +258,5 @@ class LinkSet:
         if model is None:
             spec = self.scenario.link if rule is None else self.scenario.rules[rule].link
             rng = np.random.default_rng([self.seed, DIRECTIONS.index(direction), index + 1])
-            model = self._models[(direction, index)] = spec.build(rng)
+            model = self._models[(direction, index)] = spec.build(rng, self.anchors)
         return model

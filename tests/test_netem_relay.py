@@ -257,6 +257,7 @@ def test_daemon_relays_and_stops_cleanly(
         f'seed = 1\nstats_file = "{stats_file}"\nstats_interval = 60\n'
         f'[input]\nconnect = ["{e_in}"]\n[avatar]\nconnect = ["{e_av}"]\n'
     )
+    launched = time.monotonic()
     proc = daemon_process("netem", "--scenario", "lan", "--config", str(cfg))
     try:
         stats = _wait_for_stats(inp, proc, timeout=30.0)
@@ -270,6 +271,8 @@ def test_daemon_relays_and_stops_cleanly(
         assert "relay closed" in proc.text()
         final = json.loads(stats_file.read_text())
         assert final["up"]["delivered"] == 1 and final["up"]["unheard"] == 0
+        # the final stats, written after close, keep the relay's uptime (found: 0.0 in every report)
+        assert 0.0 < final["uptime"] <= time.monotonic() - launched
     finally:
         inp.close()
         ava.close()

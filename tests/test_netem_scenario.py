@@ -47,15 +47,32 @@ def test_moon_lossy_is_bursty_duplicating_and_reordering() -> None:
     assert abs(np.mean([o.reordered for o in kept]) - 0.05 * 1.05) < 0.01
 
 
-def test_haptics2_outage_has_one_ten_second_window() -> None:
+def test_haptics2_outage_has_one_ten_second_window_anchored_on_the_first_job() -> None:
+    """The window counts from the first job request, not from the relay's start: however long the
+    stations take to boot (12-14 s under load once made a 5-15 s window miss every job), the outage
+    lands on the job's traffic, in both directions."""
     s = load_scenario("haptics2-outage")
     assert len(s.link.outages) == 1 and s.link.outages[0].duration == 10.0
-    model = LinkSet(s, seed=0).model_for("down", "mmt/down/world")
-    start = s.link.outages[0].start
-    assert model.transmit(start - 0.1, 10).dropped is None
-    assert model.transmit(start + 0.1, 10).dropped == "outage"
-    assert model.transmit(start + 9.9, 10).dropped == "outage"
-    assert model.transmit(start + 10.1, 10).dropped is None
+    outage = s.link.outages[0]
+    assert outage.after == "mmt/up/jobs/*"
+    links = LinkSet(s, seed=0)
+    down = links.model_for("down", "mmt/down/world")
+    up = links.model_for("up", "mmt/up/heartbeat/input")
+    for t in (0.1, 5.1, 14.0, 30.0):  # heartbeats and world reports before any job: never an outage
+        links.saw("mmt/up/heartbeat/input", t)
+        assert up.transmit(t, 10).dropped is None and down.transmit(t, 10).dropped is None
+    first = 40.0
+    job_key = "mmt/up/jobs/0b7e4a6e-4c1a-4a8e-9d1e-2f6c7a9b8c01"
+    links.saw(job_key, first)
+    assert links.model_for("up", job_key).transmit(first, 500).dropped is None  # the request itself
+    start = first + outage.start
+    assert down.transmit(start - 0.1, 10).dropped is None
+    assert down.transmit(start + 0.1, 10).dropped == "outage"
+    assert up.transmit(start + 9.9, 10).dropped == "outage"
+    assert down.transmit(start + 10.1, 10).dropped is None
+    links.saw("mmt/up/jobs/another", first + 30.0)  # a later job does not move the window
+    assert links.anchors == {"mmt/up/jobs/*": first}
+    assert up.transmit(first + 30.0 + outage.start + 1.0, 10).dropped is None
 
 
 def test_a_user_file_is_taken_by_path(tmp_path: Path) -> None:
