@@ -7,13 +7,14 @@ STAMP  := $(VENV)/.installed
 
 .PHONY: install demo grasp-demo test slow bench experiments experiments-full lint clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml $(wildcard scripts/*.sh)
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[test,ray,experiments]'
 	@bash scripts/ensure-render-libs.sh
 	@bash scripts/ensure-chromium.sh
 	@bash scripts/ensure-iproute2.sh
+	@bash scripts/ensure-test-tools.sh
 	@touch $(STAMP)
 
 install: $(STAMP)
@@ -25,6 +26,7 @@ demo: $(STAMP)
 grasp-demo: $(STAMP)
 	MUJOCO_GL=egl $(PY) -m avatar_station.demo --object box --shift 0.08 0.05 --render out/demo.png
 
+# The suite ends with a skip summary (tests/conftest.py); under CI=true every skip outside its allow-list fails.
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(PY) -m pytest

@@ -4,19 +4,16 @@
 # with apt-get); otherwise say what is needed and exit 0: the test then skips with that message. Without
 # root the test skips anyway (namespaces need it), so nothing is installed then.
 set -u
+source "$(dirname "$0")/apt-install.sh"
 have() { command -v "$1" >/dev/null 2>&1 || [[ -x /usr/sbin/$1 || -x /sbin/$1 ]]; }
 if have ip && have ss; then
   exit 0
 fi
-if [[ $(id -u) -eq 0 ]] && command -v apt-get >/dev/null 2>&1; then
-  echo "installing Debian's iproute2 for the two-host test" >&2
-  export DEBIAN_FRONTEND=noninteractive
-  if ! apt-get install -y -q --no-install-recommends iproute2 >/dev/null 2>&1; then
-    apt-get update -q >/dev/null 2>&1 || true
-    apt-get install -y -q --no-install-recommends iproute2 >/dev/null 2>&1 \
-      || echo "could not install iproute2; the two-host test will skip (apt-get install iproute2)" >&2
-  fi
-elif [[ $(id -u) -eq 0 ]]; then
-  echo "note: ip/ss not found; the two-host test needs iproute2" >&2
-fi
+[[ $(id -u) -eq 0 ]] || exit 0
+apt_install iproute2
+case $? in
+  0) ;;
+  1) echo "could not install iproute2; the two-host test will skip (apt-get install iproute2)" >&2 ;;
+  *) echo "note: ip/ss not found; the two-host test needs iproute2" >&2 ;;
+esac
 exit 0

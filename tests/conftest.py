@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import itertools
 import os
+import re
 import subprocess
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Generator, Iterator
 from pathlib import Path
 from typing import Any, Literal
 
@@ -165,3 +166,99 @@ def lan_stack() -> Iterator[Stack]:
 
 
 # ================================================================================ end of the daemons block
+
+
+# ------------------------------------------------------------------------------------- CI: no silent skips
+# Under ``CI=true`` a skipped test is a failed one: everything the suite needs is installed by ``make
+# install`` (pip extras, and scripts/ensure-*.sh: Mesa EGL, Chromium, iproute2, openssl, systemd-analyze),
+# so a skip there means the setup or the host is broken and the promise that test checks went unchecked.
+# Only what cannot exist on some hosts whatever is installed is allowed to skip (SKIP_ALLOWED, each with
+# its reason). Every run ends with a skip summary naming each skip and whether it was allowed.
+SKIP_ALLOWED: tuple[tuple[str, str], ...] = (
+    (
+        r"network namespaces need root",
+        "test_two_hosts puts each site in its own network namespace; a CI runner that is not root cannot "
+        "make one, and no package changes that",
+    ),
+    (
+        r"cannot (make|link) network namespaces here",
+        "a container without CAP_SYS_ADMIN (or without veth support in its kernel) cannot make or link "
+        "network namespaces, even as root",
+    ),
+    (
+        r"not every fuzz family ran in this session",
+        "the fuzz budget check sums the other test_fuzz tests of the same process; it has nothing to "
+        "check when only a selection of them ran (the whole suite always runs them all)",
+    ),
+)
+"""(pattern matched against the skip reason, why no setup can avoid it)."""
+
+
+def _ci() -> bool:
+    return os.environ.get("CI", "").strip().lower() not in ("", "0", "false", "no")
+
+
+def _skip_reason(report: pytest.TestReport | pytest.CollectReport) -> str:
+    longrepr = report.longrepr
+    if isinstance(longrepr, tuple) and len(longrepr) == 3:  # (path, line, "Skipped: reason")
+        return str(longrepr[2]).removeprefix("Skipped: ")
+    return str(longrepr)
+
+
+def skip_allowed(reason: str) -> str | None:
+    """Why a skip with ``reason`` is acceptable under CI (its SKIP_ALLOWED entry), or ``None``."""
+    for pattern, why in SKIP_ALLOWED:
+        if re.search(pattern, reason):
+            return why
+    return None
+
+
+def _fail_skip_under_ci(report: pytest.TestReport | pytest.CollectReport) -> None:
+    if not (_ci() and report.skipped) or getattr(report, "wasxfail", None) is not None:
+        return
+    reason = _skip_reason(report)
+    if skip_allowed(reason) is not None:
+        return
+    report.outcome = "failed"
+    report.longrepr = (
+        f"skipped under CI=true: {reason}\n"
+        "The setup (make install: pip extras and scripts/ensure-*.sh) installs everything the suite needs, "
+        "so this skip means a broken setup or host; tests/conftest.py's SKIP_ALLOWED lists the only skips "
+        "that are accepted in CI."
+    )
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> Generator[None]:
+    outcome = yield
+    _fail_skip_under_ci(outcome.get_result())
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector: pytest.Collector) -> Generator[None]:
+    outcome = yield
+    _fail_skip_under_ci(outcome.get_result())
+
+
+def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
+    """The skip summary: how many tests skipped, each with its reason and whether CI accepts it."""
+    skipped = [r for r in terminalreporter.stats.get("skipped", []) if getattr(r, "wasxfail", None) is None]
+    refused = [
+        r
+        for r in terminalreporter.stats.get("failed", []) + terminalreporter.stats.get("error", [])
+        if str(getattr(r, "longrepr", "")).startswith("skipped under CI=true")
+    ]
+    terminalreporter.section("skip summary", sep="-")
+    terminalreporter.write_line(
+        f"{len(skipped)} skipped, {len(refused)} skips refused (CI={os.environ.get('CI', '')!r})"
+    )
+    for r in skipped:
+        reason = _skip_reason(r)
+        why = skip_allowed(reason)
+        tag = "allowed in CI" if why is not None else "would fail in CI"
+        terminalreporter.write_line(f"  SKIP [{tag}] {r.nodeid}: {reason}")
+    for r in refused:
+        terminalreporter.write_line(f"  FAIL [skip refused in CI] {r.nodeid}")
+
+
+# ------------------------------------------------------------------------------------- end of the CI block

@@ -3,7 +3,7 @@
 The browser is Debian's ``chromium``, driven over its DevTools protocol (a WebSocket, with the
 ``websockets`` package's synchronous client): no driver binary to keep in step with the browser and no
 browser download. ``scripts/ensure-chromium.sh`` installs it when it is missing (as root with apt-get);
-without it the browser test skips, except in CI (``CI`` set), where it fails.
+without it the browser test skips, which under ``CI=true`` is a failure (``tests/conftest.py``).
 
 The screenshot goes to ``out/test-artifacts/display.png`` (or ``$MMT_TEST_ARTIFACTS``); its path is
 printed in the test summary.
@@ -133,10 +133,7 @@ def chromium() -> str:
         subprocess.run(["bash", str(ROOT / "scripts" / "ensure-chromium.sh")], check=False, timeout=900)
         path = _find_chromium()
     if path is None:
-        message = "chromium is not installed and could not be (scripts/ensure-chromium.sh)"
-        if os.environ.get("CI"):
-            pytest.fail(message)
-        pytest.skip(message)
+        pytest.skip("chromium is not installed and could not be (scripts/ensure-chromium.sh)")
     return path
 
 

@@ -52,7 +52,8 @@ if TYPE_CHECKING:
     from tests.conftest import DaemonLauncher, StationConfig
 
 OPENSSL = shutil.which("openssl")
-pytestmark = pytest.mark.skipif(OPENSSL is None, reason="the openssl command line tool is needed")
+"""The certificates are made with the openssl command line tool (``make install`` installs it); only the
+TLS tests need it (through :func:`pki`), the HTTP exposure tests do not."""
 
 INPUT_ROUTER, AVATAR_ROUTER = "mmt-input-router", "mmt-avatar-router"
 INPUT_STATION, AVATAR_STATION, INTRUDER = "mmt-input-station", "mmt-avatar-station", "mmt-intruder"
@@ -121,6 +122,8 @@ class Pki:
 
 @pytest.fixture(scope="module")
 def pki(tmp_path_factory: pytest.TempPathFactory) -> Pki:
+    if OPENSSL is None:
+        pytest.skip("the openssl command line tool is needed")
     folder = tmp_path_factory.mktemp("pki")
     ca = make_ca(folder, "mmt-test-ca")
     rogue_ca = make_ca(folder, "rogue-ca")
