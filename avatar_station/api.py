@@ -10,7 +10,8 @@ learns.
 - ``GET /jobs/{id}``: one job: state, updates, costs, fingers, timings, attempts, error.
 - ``GET /jobs/{id}/events``: its history.
 - ``GET /jobs/{id}/render``: a PNG strip of the job's deployed (or last planned) grasp, re-simulated
-  (:mod:`avatar_station.render`); 409 while the job has planned nothing, 503 when this host cannot draw.
+  (:mod:`avatar_station.render`); 409 while the job has planned nothing, 503 when this host cannot create
+  an offscreen GL context; any other failure to draw is an error (500).
   Drawn in a worker thread, so the server keeps answering meanwhile.
 - ``POST /jobs/{id}/cancel``: stop a job (token).
 - ``GET /metrics``: Prometheus text format.
@@ -26,7 +27,7 @@ import anyio.to_thread
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Response
 from pydantic import BaseModel, Field
 
-from avatar_station.render import NoTrajectory, RenderUnavailable
+from avatar_station.render import NoTrajectory, RenderFailed, RenderUnavailable
 from avatar_station.store import JobRecord, JobStore
 from common.records import EventView, Health, JobView
 from common.service import bearer_guard
@@ -47,7 +48,7 @@ class AvatarControl(Protocol):
 
     def render(self, job_id: str) -> bytes:
         """A PNG of the job's last planned grasp (``KeyError``: no such job; ``NoTrajectory``,
-        ``RenderUnavailable``)."""
+        ``RenderUnavailable``: no GL context here; anything else is an error)."""
         ...
 
 
@@ -121,7 +122,7 @@ def create_app(control: AvatarControl, token: str = "") -> FastAPI:
             200: {"content": {"image/png": {}}, "description": "a strip of five moments of the grasp"},
             404: {"description": "no such job"},
             409: {"description": "the job has no planned trajectory yet"},
-            503: {"description": "pictures cannot be drawn on this host (the reason is given)"},
+            503: {"description": "this host cannot create an offscreen GL context (the reason is given)"},
         },
     )
     async def render_job(job_id: str) -> Response:
@@ -133,9 +134,10 @@ def create_app(control: AvatarControl, token: str = "") -> FastAPI:
             raise HTTPException(409, str(exc)) from None
         except RenderUnavailable as exc:
             raise HTTPException(503, f"cannot render here: {exc}") from None
-        except Exception as exc:  # a picture must never take the API down
+        except Exception as exc:  # an error, not "cannot render": a 500 that names it; the API goes on
             log.exception("rendering job %s failed", job_id)
-            raise HTTPException(503, f"rendering failed: {type(exc).__name__}: {exc}") from None
+            reason = str(exc) if isinstance(exc, RenderFailed) else f"{type(exc).__name__}: {exc}"
+            raise HTTPException(500, f"rendering failed: {reason}") from None
         return Response(png, media_type="image/png")
 
     @jobs.post("/{job_id}/cancel", response_model=JobView, dependencies=[Depends(guard)])

@@ -15,7 +15,8 @@
 5. ``--render FILE.png`` saves an offscreen picture of the final grasp (``MUJOCO_GL=egl`` on a headless
    machine; it is the default here when unset).
 
-Exit status: 0 when the grasp succeeds, 1 when it fails, 2 on bad arguments.
+Exit status: 0 when the grasp succeeds, 1 when it fails, 2 on bad arguments, 3 when ``--render`` cannot
+create an offscreen GL context here (any other error while drawing is a traceback, like any other bug).
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ from numpy.typing import ArrayLike, NDArray
 from common import dmp
 from common.cost import CostTerms, rollout_cost
 from common.operator import scripted_demo, split_demo
-from common.render import Camera, render_frames, save_png
+from common.render import Camera, RenderError, render_frames, save_png
 from common.scene import FINGERS, Scene, build_scene, resolve_object
 from common.sim import Episode, GraspResult, GraspSimulator, GraspTiming, build_episode, evaluate
 from common.vocabulary import OBJECT_KINDS, SCENE_KINDS
@@ -177,7 +178,7 @@ def render_final(scene: Scene, episode: Episode, state: Array, path: Path) -> Pa
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """The command line; returns the exit status (0 success, 1 failed grasp, 2 bad arguments)."""
+    """The command line; returns the exit status (0 success, 1 failed grasp, 2 bad arguments, 3 no GL)."""
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
@@ -187,6 +188,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except RenderError as exc:
+        print(f"cannot render here: {exc}", file=sys.stderr)
+        return 3
     if args.json:
         print(json.dumps(outcome.to_json()))
     else:

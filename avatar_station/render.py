@@ -14,9 +14,10 @@ fails hard (no library, a crash in native code) must not take the daemon down wi
 :meth:`JobRenderer.render` from a worker thread, one render at a time, and keeps the last pictures (a
 policy never changes once stored, so a picture of it stays right).
 
-Errors: :class:`NoTrajectory` (the job has planned nothing yet: HTTP 409) and
-:class:`RenderUnavailable` (the child could not draw, with its reason: HTTP 503). An unknown job is
-``KeyError`` (HTTP 404).
+Errors: :class:`NoTrajectory` (the job has planned nothing yet: HTTP 409), :class:`RenderUnavailable`
+(this host cannot create an offscreen GL context, the one failure that means "cannot render here": HTTP
+503) and :class:`RenderFailed` (anything else went wrong while drawing, a bug or a renderer that crashed
+or hung: HTTP 500). An unknown job is ``KeyError`` (HTTP 404).
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ from typing import Any
 from avatar_station.store import JobStore
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+NO_GL_EXIT = 3  # the child's exit status when no offscreen GL context can be created
 RENDER_TIMEOUT = 120.0  # seconds a child may take (it imports MuJoCo, simulates one roll-out, draws)
 CACHE_SIZE = 32
 
@@ -46,8 +48,13 @@ class NoTrajectory(LookupError):
 
 
 class RenderUnavailable(RuntimeError):
-    """The picture could not be drawn here (no offscreen GL, or the renderer failed); the message says
-    why."""
+    """This host cannot create an offscreen GL context (:class:`common.render.RenderError`); the message
+    says why."""
+
+
+class RenderFailed(RuntimeError):
+    """Drawing failed for another reason than a missing GL context (an error in the render code, a child
+    that crashed, hung or wrote no PNG): an error, never "cannot render here"."""
 
 
 @dataclass(frozen=True)
@@ -112,7 +119,8 @@ def job_render_input(store: JobStore, job_id: str, scene: str) -> RenderInput:
 
 
 def render_in_child(inp: RenderInput, timeout: float = RENDER_TIMEOUT) -> bytes:
-    """Draw ``inp`` in a child process (module docstring); the PNG's bytes, or :class:`RenderUnavailable`."""
+    """Draw ``inp`` in a child process (module docstring); the PNG's bytes, :class:`RenderUnavailable`
+    (no GL context) or :class:`RenderFailed` (anything else)."""
     env = dict(os.environ)
     env.setdefault("MUJOCO_GL", "egl")
     try:
@@ -125,14 +133,16 @@ def render_in_child(inp: RenderInput, timeout: float = RENDER_TIMEOUT) -> bytes:
             check=False,
         )
     except subprocess.TimeoutExpired as exc:
-        raise RenderUnavailable(f"rendering took longer than {timeout:.0f} s") from exc
+        raise RenderFailed(f"rendering took longer than {timeout:.0f} s") from exc
     except OSError as exc:
-        raise RenderUnavailable(f"cannot start the renderer: {exc}") from exc
-    if done.returncode != 0 or not done.stdout.startswith(PNG_MAGIC):
-        lines = done.stderr.decode(errors="replace").strip().splitlines()
-        reason = lines[-1] if lines else f"the renderer exited with status {done.returncode}"
-        raise RenderUnavailable(reason[:500])
-    return done.stdout
+        raise RenderFailed(f"cannot start the renderer: {exc}") from exc
+    if done.returncode == 0 and done.stdout.startswith(PNG_MAGIC):
+        return done.stdout
+    lines = done.stderr.decode(errors="replace").strip().splitlines()
+    reason = (lines[-1] if lines else f"the renderer exited with status {done.returncode}")[:500]
+    if done.returncode == NO_GL_EXIT:
+        raise RenderUnavailable(reason)
+    raise RenderFailed(reason)
 
 
 class JobRenderer:
@@ -148,7 +158,7 @@ class JobRenderer:
 
     def render(self, job_id: str) -> bytes:
         """The PNG of ``job_id``'s last planned grasp (``KeyError``, :class:`NoTrajectory`,
-        :class:`RenderUnavailable`)."""
+        :class:`RenderUnavailable`, :class:`RenderFailed`)."""
         inp = job_render_input(self.store, job_id, self.scene)
         key = inp.digest()
         with self._lock:
@@ -182,8 +192,8 @@ def draw(inp: RenderInput) -> bytes:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m avatar_station.render``: a :class:`RenderInput` as JSON on stdin, the PNG on stdout.
-    Exit 0 on success, 3 when offscreen rendering is unavailable, 1 on any other failure (the reason is
-    the last line on stderr)."""
+    Exit 0 on success, :data:`NO_GL_EXIT` when no offscreen GL context can be created, 1 on any other
+    failure (the reason is the last line on stderr)."""
     del argv
     os.environ.setdefault("MUJOCO_GL", "egl")
     try:
@@ -197,9 +207,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         png = draw(inp)
     except RenderError as exc:
         print(str(exc), file=sys.stderr)
-        return 3
+        return NO_GL_EXIT
     except Exception as exc:
-        print(f"rendering failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+        print(f"{type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
     sys.stdout.buffer.write(png)
     sys.stdout.buffer.flush()

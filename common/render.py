@@ -38,7 +38,8 @@ GAP = 4  # white pixels between the frames of a strip
 
 
 class RenderError(RuntimeError):
-    """Offscreen rendering is not possible here (no GL context) or failed; the message says why."""
+    """No offscreen GL context can be created here (the only failure that means "cannot render"); the
+    message says why. Any other exception while drawing is an error and is not turned into this."""
 
 
 @dataclass(frozen=True)

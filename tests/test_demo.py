@@ -105,9 +105,7 @@ def test_render_writes_a_png_of_the_final_grasp(tmp_path: Path) -> None:
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     cmd = [sys.executable, "-m", "avatar_station.demo", "--object", "cube", "--render", str(target), "--json"]
     done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
-    if done.returncode != 0 and (
-        "EGL" in done.stderr or "OpenGL" in done.stderr or "gladLoadGL" in done.stderr
-    ):
+    if done.returncode == 3 and "cannot render here" in done.stderr:  # no GL context (fails under CI)
         pytest.skip(f"no offscreen OpenGL here: {done.stderr.strip().splitlines()[-1]}")
     assert done.returncode == 0, done.stderr
     assert json.loads(done.stdout)["render"] == str(target)

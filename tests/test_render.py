@@ -4,8 +4,13 @@ The first test runs the three daemons as a scenario does (subprocesses, the ``la
 process): a scripted box job is deployed, its picture is fetched over HTTP, an unknown job is 404 and a
 job the avatar rejected (so it never planned) is 409. The second runs an :class:`AvatarDaemon` in this
 process with its real store and pipeline behind the real FastAPI app: 409 while a job is queued, 503 with
-the reason when the host cannot draw (``MUJOCO_GL=disable`` for the renderer's child process), the other
-routes still answering, then 200 once drawing works.
+the reason when the host cannot create a GL context (``MUJOCO_GL=disable`` for the renderer's child
+process), the other routes still answering, then 200 once drawing works, and the same picture again from
+a renderer that has no cache. A render that fails for any other reason (here: a corrupt policy in the
+store) is a 500 naming the error, never "cannot render here".
+
+Skips: only a 503 "cannot render here" (no GL context) skips, and under ``CI=true`` that fails too
+(``tests/conftest.py``): the setup installs Mesa's EGL.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import pytest
 
 from avatar_station.config import AvatarConfig
 from avatar_station.daemon import AvatarDaemon
+from avatar_station.render import JobRenderer
 from common import codec, keys
 from common.messages import JobRequest
 from common.operator import scripted_demo
@@ -50,7 +56,8 @@ def _png_size(data: bytes) -> tuple[int, int]:
 
 
 def _skip_without_gl(status: int, body: bytes) -> None:
-    if status == 503 and b"unavailable" in body:
+    """Skip when the daemon says it cannot create a GL context; any other failure is left to fail."""
+    if status == 503 and "cannot render here" in json.loads(body).get("detail", ""):
         pytest.skip(f"no offscreen OpenGL here: {json.loads(body)['detail']}")
 
 
@@ -64,7 +71,7 @@ def test_render_of_a_deployed_job_on_the_real_daemons(lan_stack: Stack) -> None:
     assert ctype == "image/png" and body.startswith(PNG)
     assert _png_size(body) == (STRIP_WIDTH, FRAME_SIZE[0])
     again = _get(f"{lan_stack.avatar_url}/jobs/{job_id}/render")
-    assert again[0] == 200 and again[2] == body  # the same grasp, the same picture
+    assert again[0] == 200 and again[2] == body  # served again (from the daemon's cache: see below)
 
     status, ctype, body = _get(f"{lan_stack.avatar_url}/jobs/{uuid.uuid4()}/render")
     assert status == 404 and ctype.startswith("application/json") and "no job" in json.loads(body)["detail"]
@@ -92,7 +99,7 @@ def test_a_rejected_job_has_nothing_to_render(lan_stack: Stack) -> None:
     assert _get(f"{lan_stack.avatar_url}/health")[0] == 200
 
 
-def test_render_states_in_process_409_then_503_without_gl_then_200(
+def test_render_states_in_process_409_then_503_without_gl_then_200_then_500_when_drawing_fails(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from fastapi.testclient import TestClient
@@ -123,6 +130,17 @@ def test_render_states_in_process_409_then_503_without_gl_then_200(
         _skip_without_gl(drawn.status_code, drawn.content)
         assert drawn.status_code == 200 and drawn.headers["content-type"] == "image/png"
         assert drawn.content.startswith(PNG) and _png_size(drawn.content) == (STRIP_WIDTH, FRAME_SIZE[0])
+        # The same grasp, the same picture: drawn again in a new child by a renderer without a cache.
+        fresh = JobRenderer(daemon.store, config.world.scene).render(request.job_id)
+        assert fresh == drawn.content
+
+        # A picture that fails for another reason than GL is an error (500), not "cannot render here".
+        daemon.store.put_artifact(request.job_id, "policy-0", {"weights": "not a DMP"})
+        broken = client.get(url)
+        assert broken.status_code == 500, broken.text
+        detail = broken.json()["detail"]
+        assert detail.startswith("rendering failed") and "cannot render" not in detail
+        assert client.get("/health").status_code == 200
     finally:
         daemon.pipeline.close()
         daemon.robot.close()

@@ -6,8 +6,9 @@ where the object truly is), and in the shift sweep the largest shift of each axi
 reach (one row: the DMP alone). In the uncertainty sweep, only at the largest goal exploration.
 
 Rendering happens in this process, so ``MUJOCO_GL`` must be set before MuJoCo is imported (the CLI sets
-``egl`` unless it is set). A host that cannot render is told once on the log and the sweep goes on
-without pictures.
+``egl`` unless it is set). A host that cannot create an offscreen GL context
+(:class:`common.render.RenderError`) is told once on the log and the sweep goes on without pictures; any
+other exception while drawing is a bug and stops the sweep (it resumes from ``results.csv``).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import numpy as np
 from avatar_station.experiments.figures import grasp_figure, learner_label
 from avatar_station.experiments.runner import Outcome, Runner
 from avatar_station.experiments.sweeps import RunSpec, SweepSize
-from common.render import grasp_strip
+from common.render import RenderError, grasp_strip
 from common.scene import Scene, build_scene
 
 log = logging.getLogger(__name__)
@@ -55,7 +56,7 @@ class GraspPictures:
             return
         try:
             self.written.append(self.draw(spec, row, outcome))
-        except Exception as exc:  # a picture is never worth a sweep
+        except RenderError as exc:  # no GL context here: the sweep goes on without pictures
             self.enabled = False
             log.warning("no grasp pictures on this host (%s: %s); the sweep goes on", type(exc).__name__, exc)
 
