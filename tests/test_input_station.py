@@ -36,3 +36,40 @@ def test_a_payload_cannot_redirect_itself_to_another_jobs_key(tmp_path: Path) ->
         assert job is not None and job.status is not None and job.status["state"] == "planning"
     finally:
         daemon.store.close()
+
+
+def test_the_store_keeps_the_highest_status_sequence_number(tmp_path: Path) -> None:
+    """Statuses are whole snapshots (DESIGN §8): a reordered or duplicated older one must not replace a
+    newer one, neither in the job's status nor in its timeline of views; a newer one always does."""
+    from input_station.store import InputStore
+
+    store = InputStore(tmp_path / "input.sqlite")
+    try:
+        store.add("a", b"request", {}, 0.0)
+        assert store.offer_status("a", 5, {"state": "learning", "seq": 5})
+        assert not store.offer_status("a", 3, {"state": "planning", "seq": 3})  # reordered: older
+        assert not store.offer_status("a", 5, {"state": "learning", "seq": 5})  # duplicated
+        job = store.get("a")
+        assert job is not None and job.status_seq == 5 and job.status == {"state": "learning", "seq": 5}
+        assert store.offer_status("a", 6, {"state": "deploying", "seq": 6})
+        job = store.get("a")
+        assert job is not None and job.status_seq == 6 and job.state == "deploying"
+        assert [v["seq"] for v in store.views("a")] == [5, 6]
+        assert not store.offer_status("unknown", 9, {"state": "learning"})
+    finally:
+        store.close()
+
+
+def test_the_daemon_counts_stale_statuses_and_keeps_the_newest(tmp_path: Path) -> None:
+    """The same through the daemon's downlink handler: an older status arriving late is counted stale."""
+    daemon = InputDaemon(InputConfig(store=tmp_path / "input.sqlite"))
+    try:
+        job_id = keys.new_job_id()
+        daemon.store.add(job_id, b"request", {"object_kind": "box"}, 0.0)
+        for seq, state in ((4, "learning"), (2, "planning"), (4, "learning")):
+            daemon._handle(_sample(keys.job_status(job_id), JobStatus(job_id=job_id, seq=seq, state=state)))
+        job = daemon.store.get(job_id)
+        assert job is not None and job.status_seq == 4 and job.state == "learning"
+        assert daemon.counters["statuses"] == 1 and daemon.counters["stale_statuses"] == 2
+    finally:
+        daemon.store.close()
