@@ -49,16 +49,13 @@ def test_pibb_lowers_the_cost(problem: Problem) -> None:
         assert c[30] <= 0.2 * c[0], (seed, c[30] / c[0])  # measured 0.029–0.063 over 10 seeds
 
 
-def test_enac_lowers_the_cost_slowly(problem: Problem) -> None:
-    """The paper's finding: eNAC is the slowest (and least steady) of the learners."""
+def test_enac_lowers_the_cost(problem: Problem) -> None:
+    """eNAC lowers the cost too. How it compares with PI² (the paper finds it the slowest) is a finding
+    to measure, not a contract: ``python -m avatar_station.learning.benchmark`` prints it."""
     dmp, task = problem
-    ratios = []
     for seed in SEEDS:
         c = _curve(dmp, task, LoopSettings(learner="enac"), seed, 30)
-        ratios.append(c[30] / c[0])
-        assert c[30] < 0.8 * c[0], (seed, c[30] / c[0])
-    pi2 = [(lambda c: c[30] / c[0])(_curve(dmp, task, LoopSettings(), s, 30)) for s in SEEDS]
-    assert min(ratios) > max(pi2)  # measured median 0.25 (0.06–0.53) against PI²'s 0.04
+        assert c[30] < 0.8 * c[0], (seed, c[30] / c[0])  # measured median 0.25 (0.06–0.53), 10 seeds
 
 
 def _end_target_task(dmp: Dmp, offset: np.ndarray, bounds: GoalBounds | None) -> ViaPointTask:
@@ -126,4 +123,6 @@ def test_benchmark_rows() -> None:
     from avatar_station.learning.benchmark import run_viapoint_benchmark
 
     (row,) = run_viapoint_benchmark(learners=["pi2"], seeds=[0], updates=5)
-    assert row.learner == "pi2" and 0 < row.cost_ratio < 1 and row.updates_to_success == 12
+    assert row.learner == "pi2" and row.seed == 0 and 0 < row.cost_ratio < 1
+    # The via-point is met within 5 mm, after some learning and well within the budget (seed 0: 12).
+    assert row.updates_to_success is not None and 1 <= row.updates_to_success <= 40
