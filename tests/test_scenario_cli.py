@@ -1,12 +1,28 @@
 """``mmt-scenario`` as a newcomer runs it: every option explained, a relative ``--keep``, and an outage
-scenario that proves it hit the job's traffic (real daemons on loopback)."""
+scenario that proves it hit the job's traffic (real daemons on loopback); the command line itself (as a
+subprocess: ``list``, argument errors), and the job ``make demo`` runs, through the real daemons.
+
+``make demo`` is the project's main job: the Makefile's recipe is read here and its ``mmt-scenario``
+command run as a subprocess (the installed console script, as the Makefile runs it), only with the report
+written to a temporary folder. It starts the avatar station, the input station and the netem relay on
+free loopback ports over the Earth–Moon link (~1.3 s one way); the box moves (10, 5) cm during the delay
+and is perceived 4 cm off, so the DMP alone fails on the robot. What must hold is what the README
+promises of it: the job succeeds, after at least one re-plan (a deployment that failed on the robot,
+then learning, then a deployment that grasped), every message crossed the Moon's delay, and the report
+agrees with the avatar's HTTP view of the job.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import re
+import shlex
+import subprocess
+import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -23,7 +39,10 @@ from input_station.scenario import (
     summary,
     write_configs,
 )
-from netem.scenario import load_scenario
+from netem.scenario import load_scenario, scenario_names
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = Path(sys.executable).with_name("mmt-scenario")
 
 
 def test_every_option_of_mmt_scenario_has_help() -> None:
@@ -136,3 +155,116 @@ def test_a_run_whose_outage_never_touches_traffic_fails(
     assert report["status"] == "succeeded" and report["outage"]["touched_traffic"] is False
     assert code == 1
     assert "outage: 0 samples dropped" in out.out and "the scenario's outage dropped no sample" in out.err
+
+
+# ---------------------------------------------------------------------------------------------- make demo
+def _command() -> list[str]:
+    """The console script (installed beside this interpreter), or the module where it is not."""
+    return [str(SCRIPT)] if SCRIPT.exists() else [sys.executable, "-c", _MODULE_MAIN]
+
+
+_MODULE_MAIN = "import sys; from input_station.scenario import main; sys.exit(main())"
+
+
+def make_demo_arguments() -> list[str]:
+    """The arguments of the ``mmt-scenario`` command in the Makefile's ``demo`` recipe."""
+    text = (ROOT / "Makefile").read_text()
+    recipe = re.search(r"^demo:[^\n]*\n((?:\t[^\n]*\n)+)", text, re.MULTILINE)
+    assert recipe is not None, "the Makefile has a demo recipe"
+    words = shlex.split(recipe.group(1).replace("\\\n", " "))
+    start = next(i for i, w in enumerate(words) if w.endswith("/mmt-scenario"))
+    return words[start + 1 :]
+
+
+def _run(args: list[str], timeout: float) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([*_command(), *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess.CompletedProcess[str], dict[str, Any]]:
+    args = make_demo_arguments()
+    assert args[:2] == ["run", "moon"] and "--report" in args, args
+    report = tmp_path_factory.mktemp("demo") / "moon-report.json"
+    args[args.index("--report") + 1] = str(report)
+    done = _run(args, timeout=900)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    return done, json.loads(report.read_text())
+
+
+def test_make_demo_runs_the_moon_job_with_a_replan(
+    demo: tuple[subprocess.CompletedProcess[str], dict[str, Any]],
+) -> None:
+    done, report = demo
+    assert make_demo_arguments()[1:] == [
+        "moon",
+        "--object",
+        "box",
+        "--shift",
+        "0.10",
+        "0.05",
+        "--uncertainty",
+        "0.04",
+        "--seed",
+        "2",
+        "--report",
+        "out/moon-report.json",
+    ], "the README describes exactly this job"
+    assert (report["scenario"], report["object"], report["shift"]) == ("moon", "box", [0.10, 0.05])
+    assert (report["uncertainty"], report["seed"], report["learner"]) == (0.04, 2, "pi2")
+    assert report["status"] == "succeeded", report.get("error")
+    assert report["dmp_only_success"] is False  # the DMP alone would miss on the robot
+    attempts = report["http_status"]["summary"]["attempts"]
+    assert report["attempts"] == len(attempts) >= 2, "at least one re-plan"
+    assert attempts[0]["deployment"]["success"] is False, "the first deployment failed on the robot"
+    assert attempts[-1]["deployment"]["success"] is True and report["lifted"] is True
+    assert all(a["succeeded_in_simulation"] and a["safety"]["ok"] for a in attempts)
+    assert report["updates"] >= 1 and report["rollouts"] > attempts[0]["rollouts"], "it learned"
+    assert report["exit_codes"] == {"avatar": 0, "input": 0, "netem": 0}
+
+    # The Moon's delay (1.3 s ± 50 ms, so never under 1.25 s) separates each side's view of the job.
+    moon = load_scenario("moon")
+    floor = moon.link.delay - moon.link.jitter
+    for direction in ("up", "down"):
+        assert report["relay"][direction]["delay"]["min"] >= floor - 1e-3, report["relay"][direction]
+    assert report["one_way_delay_s"] >= floor
+    t = report["timeline"]
+    order = [t["demo_sent"], t["received_at_avatar"], t["plan_ready"], t["deployed"], t["result_at_input"]]
+    assert all(v is not None for v in order) and order == sorted(order), t
+    assert t["received_at_avatar"] - t["demo_sent"] >= floor - 1e-3
+    assert t["result_at_input"] - t["deployed"] >= floor - 1e-3
+
+    # The report is the avatar's HTTP view of the job, and the summary printed says the same.
+    http = report["http_status"]
+    assert http["state"] == "succeeded" and http["job_id"] == report["job_id"]
+    s = http["summary"]
+    assert [report[k] for k in ("updates", "rollouts", "fingers")] == [
+        s["updates"],
+        s["rollouts"],
+        s["fingers"],
+    ]
+    assert f"job {report['job_id']}: SUCCEEDED" in done.stdout
+    assert f"{report['attempts']} deployment attempt(s)" in done.stdout and "link up" in done.stdout
+
+
+def test_list_names_every_scenario_with_its_delay() -> None:
+    done = _run(["list"], timeout=120)
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.splitlines()
+    assert [line.split()[0] for line in lines] == scenario_names()
+    moon = next(line for line in lines if line.startswith("moon "))
+    assert f"{load_scenario('moon').one_way_delay * 1000:.1f} ms" in moon
+
+
+@pytest.mark.parametrize(
+    ("args", "words"),
+    [
+        (["run", "mars"], "unknown scenario 'mars'"),
+        (["run", "lan", "--uncertainty", "0.9"], "--uncertainty must be between 0 and 0.5 m"),
+        (["run", "lan", "--object", "sphere"], "invalid choice: 'sphere'"),
+        ([], "the following arguments are required"),
+    ],
+    ids=["unknown-scenario", "uncertainty", "object", "no-command"],
+)
+def test_bad_arguments_exit_2_naming_the_problem(args: list[str], words: str) -> None:
+    done = _run(args, timeout=120)
+    assert done.returncode == 2 and words in done.stderr, (done.returncode, done.stderr)
