@@ -3,17 +3,30 @@ farm worker, and the heartbeats that tell each station whether the other is ther
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
+import sqlite3
 import time
+import urllib.error
+import urllib.request
+from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from avatar_station.config import AvatarConfig
+from avatar_station.daemon import AvatarDaemon
+from common import codec, keys
 from common.custody import liveness_timeout
+from common.messages import JobRequest, JobResult, JobStatus, TaskSettings
+from common.operator import scripted_demo
+from common.transport import Transport
+from common.zenoh_config import ZenohSettings, free_loopback_endpoint, wait_matching
+from input_station.demos import encode_job
 from input_station.scenario import RunOptions, Stack, http_json, wait_until
 
 # A job that needs learning: the box moved (10, 5) cm and perceived 4 cm off across the fingers; learning
@@ -42,6 +55,18 @@ def _updates(stack: Stack, job_id: str) -> list[int]:
     return [e["data"]["update"] for e in _events(stack, job_id) if e["kind"] == "update"]
 
 
+def metric_values(avatar_url: str) -> dict[str, float]:
+    """The avatar's ``/metrics`` as ``{name or name{labels}: value}`` (Prometheus text format)."""
+    with urllib.request.urlopen(f"{avatar_url}/metrics", timeout=10) as resp:
+        text = resp.read().decode()
+    out = {}
+    for line in text.splitlines():
+        if line and not line.startswith("#"):
+            name, value = line.rsplit(" ", 1)
+            out[name] = float(value)
+    return out
+
+
 # ---------------------------------------------------------------------------------------------- lossy link
 def test_exactly_once_over_a_lossy_reordering_link_with_an_outage(tmp_path: Path) -> None:
     scenario = _scenario(
@@ -65,6 +90,7 @@ def test_exactly_once_over_a_lossy_reordering_link_with_an_outage(tmp_path: Path
         input_jobs = http_json("GET", f"{stack.input_url}/jobs")
         avatar_health = http_json("GET", f"{stack.avatar_url}/health")
         input_health = http_json("GET", f"{stack.input_url}/health")
+        metrics = metric_values(stack.avatar_url)
     stats = json.loads(stack.stats_file.read_text()) if stack.stats_file else {}
     stack.cleanup()
     ids = [j["job_id"] for j in avatar_jobs]
@@ -79,7 +105,13 @@ def test_exactly_once_over_a_lossy_reordering_link_with_an_outage(tmp_path: Path
         f"{avatar_health['link']['counters']['results_resent']}, duplicate results at the input "
         f"{input_health['counters']['duplicate_results']}"
     )
-    assert sorted(ids) == sorted(submitted) and len(set(ids)) == n  # each exactly once
+    assert sorted(ids) == sorted(submitted) and len(set(ids)) == n  # each known once, ...
+    # ... accepted once, run once and deployed once (the table above is keyed by job id, so it cannot
+    # show a job run twice; these counters can), however many copies the link delivered.
+    assert avatar_health["link"]["counters"]["accepted"] == n
+    assert avatar_health["link"]["counters"]["duplicates"] > 0, "the link did duplicate requests"
+    assert metrics["mmt_avatar_jobs_run_total"] == n and metrics["mmt_avatar_deployments_total"] == n
+    assert all(len(j["summary"]["attempts"]) == 1 for j in avatar_jobs)
     assert len(results) == n and set(results) == {"succeeded"}
     assert all(j["state"] == "succeeded" for j in avatar_jobs)
     # The link really was bad, and the custody protocol really worked for it.
@@ -166,24 +198,32 @@ def test_a_farm_worker_killed_mid_job_is_replaced_and_the_job_is_unchanged(
 
 
 def test_relay_killed_with_messages_in_flight_the_stations_retransmission_covers_them(tmp_path: Path) -> None:
+    """The link holds every message for 1 s; the relay is SIGKILLed twice within that second: right after
+    the request was sent, and the moment the avatar publishes the result (heard on the avatar's own
+    domain, not through the relay). Both premises are checked, not assumed."""
     scenario = _scenario(tmp_path, "slow1s", "expected_delay = 1.0\n\n[link]\ndelay = 1.0\n")
     with Stack(RunOptions(scenario, workers=0, quiet=True)) as stack:
-        assert stack.daemons is not None
-        # 1. The request is in the relay's hands (the link holds it for 1 s) when the relay dies.
-        job_id = stack.submit("box")["job_id"]
-        time.sleep(0.3)
-        stack.daemons.kill("netem")
-        stack.daemons.start("netem")
-        # 2. Kill it again while the final result is on its way down.
-        wait_until(
-            lambda: stack.avatar_job(job_id)["state"] == "succeeded",
-            120,
-            "the job at the avatar",
-            stack.daemons,
-            poll=0.05,
-        )
-        stack.daemons.kill("netem")
-        assert stack.input_job(job_id)["result"] is None, "the result was still in flight"
+        assert stack.daemons is not None and stack.layout is not None
+        watch = Transport(ZenohSettings(mode="client", connect=[stack.layout.avatar_endpoint]))
+        try:
+            watch.subscribe(keys.JOB_RESULTS)
+            # 1. The request is sent (and so in the relay's hands, or on its way there) when the relay dies.
+            job_id = stack.submit("box")["job_id"]
+            stack.daemons.kill("netem")
+            with pytest.raises(urllib.error.HTTPError):  # premise: it had not crossed yet
+                stack.avatar_job(job_id)
+            stack.daemons.start("netem")
+            # 2. Kill it again the moment the final result is published, before the link delivers it.
+            deadline = time.monotonic() + 120
+            while True:
+                item = watch.inbox.get(timeout=max(deadline - time.monotonic(), 0.1))
+                assert item is not None and time.monotonic() < deadline, "no result from the avatar"
+                if item.key == keys.job_result(job_id):
+                    break
+            stack.daemons.kill("netem")
+        finally:
+            watch.close()
+        assert stack.input_job(job_id)["result"] is None, "premise: the result was still in flight"
         stack.daemons.start("netem")
         view = stack.follow(job_id, timeout=120)
         health = http_json("GET", f"{stack.input_url}/health")
@@ -212,3 +252,193 @@ def test_heartbeats_tell_each_station_whether_the_other_is_reachable(learning_st
     stack.daemons.start("input")
     stack.wait_up()
     assert http_json("GET", f"{stack.avatar_url}/health")["peer"]["reachable"] is True
+    # And the other way: the input station notices the avatar is gone, and that it is back.
+    mine = http_json("GET", f"{stack.input_url}/health")["peer"]
+    assert mine["reachable"] is True and mine["timeout_s"] == pytest.approx(liveness_timeout(stack.delay))
+    stack.daemons.stop("avatar")
+    wait_until(
+        lambda: not http_json("GET", f"{stack.input_url}/health")["peer"]["reachable"],
+        mine["timeout_s"] + 10,
+        "the input station to notice the avatar is gone",
+        poll=0.2,
+    )
+    stack.daemons.start("avatar")
+    stack.wait_up()
+    assert http_json("GET", f"{stack.input_url}/health")["peer"]["reachable"] is True
+
+
+# ---------------------------------------------------------------------------------------------- cancel
+def _cancel(url: str, job_id: str, token: str) -> Any:
+    return http_json("POST", f"{url}/jobs/{job_id}/cancel", {"reason": "changed my mind"}, token=token)
+
+
+def _deployed(stack: Stack, job_id: str) -> bool:
+    return any(e["state"] == "deploying" for e in _events(stack, job_id))
+
+
+# Shape learning alone cannot move the grasp 4 cm sideways (the forcing fades with the phase): a job that
+# keeps learning for all its 40 updates unless it is stopped.
+ENDLESS_TASK = {**LEARNING_TASK, "goal_learning": False}
+
+
+def test_a_valid_token_cancels_a_queued_job_and_learning_jobs_at_either_station(
+    learning_stack: Stack,
+) -> None:
+    stack = learning_stack
+    budget = ENDLESS_TASK["max_updates"]
+    learning = stack.submit("box", seed=2, **ENDLESS_TASK)["job_id"]
+    queued = stack.submit("box", seed=2, **ENDLESS_TASK)["job_id"]
+    wait_until(
+        lambda: max(_updates(stack, learning), default=0) >= 1, 120, "update 1", stack.daemons, poll=0.05
+    )
+    # A queued job, at the avatar: cancelled at once, and never run.
+    assert _cancel(stack.avatar_url, queued, stack.token)["state"] == "cancelled"
+    # The learning job, at the input station: the cancel crosses the link and stops it at its next update.
+    assert _cancel(stack.input_url, learning, stack.token)["job_id"] == learning
+    assert stack.follow(learning, timeout=120)["result"]["state"] == "cancelled"
+    assert stack.avatar_job(learning)["summary"]["updates"] < budget, "it stopped learning"
+    assert not _deployed(stack, learning)
+    assert stack.follow(queued, timeout=60)["result"]["state"] == "cancelled"
+    assert _updates(stack, queued) == [] and not _deployed(stack, queued)
+    # Another learning job, cancelled at the avatar.
+    third = stack.submit("box", seed=2, **ENDLESS_TASK)["job_id"]
+    wait_until(lambda: max(_updates(stack, third), default=0) >= 1, 120, "update 1", stack.daemons, poll=0.05)
+    _cancel(stack.avatar_url, third, stack.token)
+    assert stack.follow(third, timeout=120)["result"]["state"] == "cancelled"
+    assert stack.avatar_job(third)["summary"]["updates"] < budget and not _deployed(stack, third)
+    # A finished job stays as it was; the daemons go on.
+    assert _cancel(stack.avatar_url, third, stack.token)["state"] == "cancelled"
+    health = http_json("GET", f"{stack.avatar_url}/health")
+    assert health["status"] == "ok" and health["running"] is None and health["queue"] == []
+
+
+# ---------------------------------------------------------------------------------------------- custody
+def test_the_input_station_killed_with_jobs_in_custody_sends_them_after_its_restart(
+    learning_stack: Stack,
+) -> None:
+    """The avatar is down, so nothing acknowledges the two jobs: the input station holds them in custody
+    when it is SIGKILLed. Restarted, it still has them, sends them, and each becomes one job with a result."""
+    stack = learning_stack
+    assert stack.daemons is not None
+    stack.daemons.stop("avatar")
+    quick = {"max_updates": 0, "max_attempts": 1}
+    jobs = [stack.submit("cylinder", seed=s, **quick)["job_id"] for s in (7, 8)]
+    assert all(stack.input_job(j)["acknowledged_at"] is None for j in jobs), "premise: still in custody"
+    stack.daemons.kill("input")
+    stack.daemons.start("avatar")
+    wait_until(
+        lambda: http_json("GET", f"{stack.avatar_url}/health", timeout=2), 120, "the avatar's HTTP endpoint"
+    )  # not checking the daemons: the input station is down on purpose
+    stack.daemons.start("input")
+    stack.wait_up()
+    views = [stack.follow(j, timeout=120) for j in jobs]
+    assert all(v["result"] is not None and v["sends"] >= 2 for v in views), views  # re-sent after restart
+    at_avatar = [j["job_id"] for j in http_json("GET", f"{stack.avatar_url}/jobs")]
+    assert all(at_avatar.count(j) == 1 for j in jobs)
+    assert all(stack.avatar_job(j)["state"] == v["result"]["state"] for j, v in zip(jobs, views, strict=True))
+
+
+# ---------------------------------------------------------------------------------------------- learners
+def test_the_other_learners_run_the_mujoco_grasp_through_the_daemons(
+    learning_stack: Stack, reference: dict[str, Any]
+) -> None:
+    """PI²'s learning job (``reference``) with each other learner the input station can ask for, on the
+    farm's MuJoCo grasp. Every one runs its own update rule (its first update's cost is not PI²'s), moves
+    the policy, and reports each update and its result over the link. With a 12-update budget PI^BB and
+    PoWER learn this grasp (seeded, so reproducible: measured 5 and 4 updates; with 40 updates the slower
+    decay of exploration keeps PI^BB from it, a finding for the experiments, not for this test); eNAC,
+    which does not learn the goal, gets 4 updates to keep the suite short, and may fail, with the reason."""
+    stack = learning_stack
+    summaries = {}
+    for learner, budget in (("pibb", 12), ("power", 12), ("enac", 4)):
+        job_id = stack.submit("box", seed=2, learner=learner, **{**LEARNING_TASK, "max_updates": budget})[
+            "job_id"
+        ]
+        view = stack.follow(job_id, timeout=300)
+        s = summaries[learner] = stack.avatar_job(job_id)["summary"]
+        assert s["task"]["learner"] == learner and 1 <= s["updates"] <= budget, (learner, s["updates"])
+        assert s["costs"][1] != reference["costs"][1] and len(set(s["costs"])) > 1, (learner, s["costs"])
+        assert view["status"]["update_count"] == s["updates"], "each update crossed the link"
+        if learner == "enac" and view["result"]["state"] == "failed":
+            assert s["updates"] == budget and "no successful grasp in simulation" in s["error"], s["error"]
+        else:
+            assert view["result"]["state"] == "succeeded", (learner, s.get("error"), s["costs"])
+            assert s["attempts"][0]["deployment"]["success"] is True
+    print("\n" + "\n".join(f"{k}: {v['updates']} updates, costs {v['costs']}" for k, v in summaries.items()))
+
+
+# ---------------------------------------------------------------------------------------------- persistence
+class StoreCheckingAvatar(AvatarDaemon):
+    """The real avatar daemon, which before each downlink message about a job checks that its store
+    already holds what the message tells: the job (an ack), its snapshot at that sequence number and state
+    (a status or a result). Read through a connection of its own, so only committed rows count."""
+
+    def __init__(self, config: AvatarConfig) -> None:
+        super().__init__(config)
+        self.checked: Counter[str] = Counter()
+        self.results: set[str] = set()  # jobs whose result was published
+        self.violations: list[str] = []
+
+    def _publish(self, key: str, message: Any) -> None:
+        job_id = getattr(message, "job_id", None)
+        if job_id is not None:  # heartbeats and world states are not about a job
+            self._check(type(message).__name__, job_id, message)
+        super()._publish(key, message)
+
+    def _check(self, kind: str, job_id: str, message: Any) -> None:
+        with contextlib.closing(sqlite3.connect(self.config.store, timeout=30)) as db:
+            job = db.execute("SELECT seq, state FROM jobs WHERE job_id = ?", (job_id,)).fetchone()
+            event = None
+            if isinstance(message, JobStatus | JobResult):
+                event = db.execute(
+                    "SELECT state FROM events WHERE job_id = ? AND seq = ?", (job_id, message.seq)
+                ).fetchone()
+        with self._lock:
+            self.checked[kind] += 1
+            if isinstance(message, JobResult):
+                self.results.add(job_id)
+            if job is None:
+                self.violations.append(f"{kind} for job {job_id} published before the job was stored")
+            elif isinstance(message, JobStatus | JobResult) and (event is None or event[0] != message.state):
+                self.violations.append(f"{kind} seq {message.seq} ({message.state}) published before stored")
+
+
+def test_the_avatar_stores_every_change_before_it_publishes_it(tmp_path: Path) -> None:
+    """A learning job (several updates, then its result), a duplicate of it and a request it rejects, sent
+    over a real Zenoh session to a running avatar daemon: every ack, status and result it publishes was
+    in its SQLite file first (DESIGN §2 step 8: what the operator sees is always something the store
+    holds)."""
+    endpoint = free_loopback_endpoint()
+    config = AvatarConfig.model_validate(
+        {
+            "store": tmp_path / "avatar.sqlite",
+            "zenoh": {"listen": [endpoint]},
+            "http": {"port": 0},
+            "farm": {"workers": 0},
+            "world": {
+                "shift": [0.10, 0.05],
+                "perception_error": 0.04,
+                "perception_seed": 2,
+                "uncertainty": 0.04,
+            },
+        }
+    )
+    task = TaskSettings(learning_world="true", exploration_goal=0.01, max_updates=6, max_attempts=1, seed=2)
+    good = encode_job(scripted_demo("box"), "box", LEARNING_TASK["object_pose"], task=task)
+    bad = JobRequest.model_construct(**{**dict(good), "schema_version": 99, "job_id": keys.new_job_id()})
+    with StoreCheckingAvatar(config) as avatar:
+        probe = Transport(ZenohSettings(mode="client", connect=[endpoint]))
+        try:
+            for request in (good, good, bad):
+                pub = probe.publisher(keys.job_request(request.job_id))
+                assert wait_matching(pub, 10.0), "the avatar's request subscriber is not visible"
+                pub.put(codec.encode(request))
+            wait_until(lambda: {good.job_id, bad.job_id} <= avatar.results, 300, "both results", poll=0.1)
+        finally:
+            probe.close()
+        with avatar._lock:
+            checked, violations = dict(avatar.checked), list(avatar.violations)
+        summary = avatar.store.get(good.job_id).summary  # type: ignore[union-attr]
+    assert violations == [], violations
+    assert summary["updates"] >= 2, "the job learned: statuses of several updates were checked"
+    assert checked["JobAck"] >= 3 and checked["JobStatus"] >= 3 + summary["updates"], checked
