@@ -1,4 +1,6 @@
-"""No trajectory reaches the robot outside the safety envelope: many random policies through the pipeline."""
+"""Nothing unchecked reaches the robot (docs/reliability.md, safety): many random policies through the
+pipeline never deploy outside the safety envelope; a plan that failed in simulation is never deployed;
+and what a learned plan deploys is the noise-free policy, never one of the roll-outs explored around it."""
 
 from __future__ import annotations
 
@@ -17,6 +19,20 @@ from common.messages import DmpSpec, TaskSettings
 from common.operator import scripted_demo
 from common.sim import GraspTiming, commanded_poses
 from input_station.demos import encode_job
+
+
+class RecordingEvaluator(InProcessEvaluator):
+    """The in-process farm, remembering every batch of reach trajectories it simulated."""
+
+    def __init__(self, config: FarmConfig) -> None:
+        super().__init__(config)
+        self.batches: list[np.ndarray] = []
+
+    def evaluate(
+        self, target: str, trajectories: Any, dt: float, timing: GraspTiming, object_poses: Any
+    ) -> Any:
+        self.batches.append(np.array(trajectories, dtype=float))
+        return super().evaluate(target, trajectories, dt, timing, object_poses)
 
 
 class RecordingRobot(SimulatedRobot):
@@ -99,8 +115,68 @@ def test_random_policies_never_deploy_outside_the_envelope(tmp_path: Path) -> No
         assert record.deployment is None  # it never reached the robot
     states = {j.state for j in jobs}
     assert states <= {"succeeded", "failed"} and len(jobs) == n
+    attempts = [a for j in jobs for a in j.summary.get("attempts", [])]
+    assert len(robot.executed) == sum("deployment" in a for a in attempts)
+    assert all(a["succeeded_in_simulation"] for a in attempts if "deployment" in a)
     print(
         f"\n{n} random policies: {len(robot.executed)} deployed (all inside the envelope), "
         f"{len(rejected)} stopped by the envelope, "
         f"{sum('no successful grasp' in str(j.summary.error) for j in jobs)} failed in simulation"
     )
+
+
+def test_a_plan_that_failed_in_simulation_is_never_deployed_and_exploration_noise_never_reaches_the_robot(
+    tmp_path: Path,
+) -> None:
+    """Two jobs whose DMP ends 4 cm beside the box (across the fingers: gentle, inside the envelope, but
+    the hand closes beside the box). Without learning (``max_updates`` 0) the plan fails in simulation: it
+    must be reported and never reach the robot. With learning, the deployed trajectory is the noise-free
+    policy that succeeded in simulation (row 0 of the farm's last batch), none of the explored roll-outs."""
+    base = encode_job(scripted_demo("box"), "box", [0.0, 0.0, 0.035, 0.0, 0.0, 0.0])
+    beside = base.dmp.model_copy(
+        update={"goal": np.asarray(base.dmp.goal) + np.array([0.0, 0.04, 0, 0, 0, 0])}
+    )
+    store = JobStore(tmp_path / "jobs.sqlite")
+    robot = RecordingRobot(WorldSettings())
+    farm = RecordingEvaluator(FarmConfig(workers=0))
+    pipeline = Pipeline(
+        store=store,
+        robot=robot,
+        farm=FarmSettings(workers=0),
+        world=WorldSettings(),
+        settings=PipelineSettings(max_attempts=1),
+        notify=lambda rec: None,
+        evaluator=farm,
+    ).start()
+    records = {}
+    try:
+        for name, updates in (("no learning", 0), ("learning", 30)):
+            task = TaskSettings(max_updates=updates, max_attempts=1)
+            request = base.model_copy(update={"job_id": keys.new_job_id(), "dmp": beside, "task": task})
+            store.add_job(request.job_id, codec.encode(request), {"object_kind": "box"})
+            farm.batches.clear()
+            deployed_before = len(robot.executed)
+            pipeline.run(request.job_id)
+            records[name] = (store.get(request.job_id), list(farm.batches), robot.executed[deployed_before:])
+    finally:
+        pipeline.close()
+        robot.close()
+        store.close()
+
+    job, batches, deployed = records["no learning"]
+    assert (
+        job is not None
+        and job.state == "failed"
+        and "no successful grasp in simulation" in job.summary["error"]
+    )
+    assert job.summary["attempts"][0]["succeeded_in_simulation"] is False and len(batches) == 1
+    assert deployed == [], "a plan that failed in simulation reached the robot"
+
+    job, batches, deployed = records["learning"]
+    assert job is not None and job.state == "succeeded", job.summary.get("error")
+    assert job.summary["updates"] >= 1 and len(batches) == job.summary["updates"] + 1
+    ((reach, _, _),) = deployed
+    noise_free = batches[-1][0]
+    assert np.array_equal(reach, noise_free), "the deployed trajectory is the noise-free policy"
+    explored = [row for b in batches for row in b[1:] if not np.array_equal(row, b[0])]
+    assert explored and not any(np.allclose(reach, row, atol=1e-9) for row in explored)
