@@ -80,10 +80,13 @@ def test_a_tiny_sweep_writes_results_figures_and_report(
     for t in ("box", "cylinder"):
         r = by[("shift", t, "x", "0.4")]
         assert r["status"] == "unreachable" and float(r["ik_grasp_error"]) > 0.04
-    # ... and the cylinder knocked over at y +40 cm needs learning
+    # ... and the cylinder knocked over at y +40 cm needs learning, which fixes it within the 2 updates and
+    # cuts the cost by at least half (measured: learned at update 1, the cost down 89 %)
     learned = by[("shift", "cylinder", "y", "0.4")]
-    assert learned["dmp_alone_success"] == "false" and learned["status"] in ("learned", "not_within_cap")
-    assert int(learned["rollouts"]) == 8 * len(learned["costs"].split())  # 1 + 7 roll-outs per update
+    assert learned["dmp_alone_success"] == "false" and learned["status"] == "learned", learned
+    costs = [float(c) for c in learned["costs"].split()]
+    assert 1 <= int(learned["updates"]) <= 2 and min(costs[1:]) <= 0.5 * costs[0], costs
+    assert int(learned["rollouts"]) == 8 * len(costs)  # 1 + 7 roll-outs per update
     curve = next(r for r in rows if r["sweep"] == "curve")
     assert len(curve["costs"].split()) == 3  # updates 0, 1 and 2: a curve does not stop at success
     unc = next(r for r in rows if r["sweep"] == "uncertainty")
