@@ -376,7 +376,7 @@ class StoreCheckingAvatar(AvatarDaemon):
     def __init__(self, config: AvatarConfig) -> None:
         super().__init__(config)
         self.checked: Counter[str] = Counter()
-        self.results: set[str] = set()  # jobs whose result was published
+        self.result_published: set[str] = set()  # jobs whose result went out
         self.violations: list[str] = []
 
     def _publish(self, key: str, message: Any) -> None:
@@ -396,7 +396,7 @@ class StoreCheckingAvatar(AvatarDaemon):
         with self._lock:
             self.checked[kind] += 1
             if isinstance(message, JobResult):
-                self.results.add(job_id)
+                self.result_published.add(job_id)
             if job is None:
                 self.violations.append(f"{kind} for job {job_id} published before the job was stored")
             elif isinstance(message, JobStatus | JobResult) and (event is None or event[0] != message.state):
@@ -433,12 +433,15 @@ def test_the_avatar_stores_every_change_before_it_publishes_it(tmp_path: Path) -
                 pub = probe.publisher(keys.job_request(request.job_id))
                 assert wait_matching(pub, 10.0), "the avatar's request subscriber is not visible"
                 pub.put(codec.encode(request))
-            wait_until(lambda: {good.job_id, bad.job_id} <= avatar.results, 300, "both results", poll=0.1)
+            both = {good.job_id, bad.job_id}
+            wait_until(lambda: both <= avatar.result_published, 300, "both results", poll=0.1)
         finally:
             probe.close()
         with avatar._lock:
             checked, violations = dict(avatar.checked), list(avatar.violations)
-        summary = avatar.store.get(good.job_id).summary  # type: ignore[union-attr]
+        job = avatar.store.get(good.job_id)
     assert violations == [], violations
+    assert job is not None and job.state == "succeeded", job
+    summary = job.summary
     assert summary["updates"] >= 2, "the job learned: statuses of several updates were checked"
     assert checked["JobAck"] >= 3 and checked["JobStatus"] >= 3 + summary["updates"], checked
