@@ -33,6 +33,7 @@ from schemathesis import GenerationMode
 from schemathesis.core.result import Err
 from schemathesis.schemas import APIOperation, BaseSchema
 
+from avatar_station.render import RENDER_TIMEOUT
 from common.operator import Demonstration, scripted_demo
 from input_station.api import DemonstrationUpload, create_app
 from input_station.config import InputConfig
@@ -162,7 +163,10 @@ def fuzz_variant(
     @given(op.as_strategy(generation_mode=mode, **fixed))
     def run(case: Any) -> None:
         nonlocal sent
-        response = case.call(base_url=api.url, session=api.session, timeout=10)
+        # A job's first picture is drawn in a child process (MuJoCo import, a roll-out, the frames): seconds
+        # on an idle machine, more on a loaded one; every other route answers at once.
+        timeout = RENDER_TIMEOUT if op.label.endswith("/render") else 10
+        response = case.call(base_url=api.url, session=api.session, timeout=timeout)
         sent += 1
         api.statuses[response.status_code] += 1
         api.by_operation[f"{op.label} [{label}]"][response.status_code] += 1
