@@ -27,9 +27,11 @@ grasp-demo: $(STAMP)
 	MUJOCO_GL=egl $(PY) -m avatar_station.demo --object box --shift 0.08 0.05 --render out/demo.png
 
 # The suite ends with a skip summary (tests/conftest.py); under CI=true every skip outside its allow-list fails.
+# Two workers, one test file each at a time: many tests wait on delayed links rather than compute, so on two
+# cores this is shorter than one process (measured here under a shared load average of 8-12: 21 min, one process 25).
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
-	$(PY) -m pytest
+	$(PY) -m pytest -n 2 --dist loadfile
 
 slow: $(STAMP)
 	$(PY) -m pytest -m slow
