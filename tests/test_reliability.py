@@ -379,11 +379,11 @@ class StoreCheckingAvatar(AvatarDaemon):
         self.result_published: set[str] = set()  # jobs whose result went out
         self.violations: list[str] = []
 
-    def _publish(self, key: str, message: Any) -> None:
+    def _publish(self, key: str, message: Any) -> bool:
         job_id = getattr(message, "job_id", None)
         if job_id is not None:  # heartbeats and world states are not about a job
             self._check(type(message).__name__, job_id, message)
-        super()._publish(key, message)
+        return super()._publish(key, message)
 
     def _check(self, kind: str, job_id: str, message: Any) -> None:
         with contextlib.closing(sqlite3.connect(self.config.store, timeout=30)) as db:

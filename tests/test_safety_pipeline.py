@@ -5,6 +5,7 @@ and what a learned plan deploys is the noise-free policy, never one of the roll-
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
