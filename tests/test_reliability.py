@@ -442,6 +442,6 @@ def test_the_avatar_stores_every_change_before_it_publishes_it(tmp_path: Path) -
         job = avatar.store.get(good.job_id)
     assert violations == [], violations
     assert job is not None and job.state == "succeeded", job
-    summary = job.summary
-    assert summary["updates"] >= 2, "the job learned: statuses of several updates were checked"
-    assert checked["JobAck"] >= 3 and checked["JobStatus"] >= 3 + summary["updates"], checked
+    updates = job.summary.updates
+    assert updates >= 2, "the job learned: statuses of several updates were checked"
+    assert checked["JobAck"] >= 3 and checked["JobStatus"] >= 3 + updates, checked

@@ -116,9 +116,9 @@ def test_random_policies_never_deploy_outside_the_envelope(tmp_path: Path) -> No
         assert record.deployment is None  # it never reached the robot
     states = {j.state for j in jobs}
     assert states <= {"succeeded", "failed"} and len(jobs) == n
-    attempts = [a for j in jobs for a in j.summary.get("attempts", [])]
-    assert len(robot.executed) == sum("deployment" in a for a in attempts)
-    assert all(a["succeeded_in_simulation"] for a in attempts if "deployment" in a)
+    attempts = [a for j in jobs for a in j.summary.attempts]
+    assert len(robot.executed) == sum(a.deployment is not None for a in attempts)
+    assert all(a.succeeded_in_simulation for a in attempts if a.deployment is not None)
     print(
         f"\n{n} random policies: {len(robot.executed)} deployed (all inside the envelope), "
         f"{len(rejected)} stopped by the envelope, "
@@ -168,14 +168,14 @@ def test_a_plan_that_failed_in_simulation_is_never_deployed_and_exploration_nois
     assert (
         job is not None
         and job.state == "failed"
-        and "no successful grasp in simulation" in job.summary["error"]
+        and "no successful grasp in simulation" in str(job.summary.error)
     )
-    assert job.summary["attempts"][0]["succeeded_in_simulation"] is False and len(batches) == 1
+    assert job.summary.attempts[0].succeeded_in_simulation is False and len(batches) == 1
     assert deployed == [], "a plan that failed in simulation reached the robot"
 
     job, batches, deployed = records["learning"]
-    assert job is not None and job.state == "succeeded", job.summary.get("error")
-    assert job.summary["updates"] >= 1 and len(batches) == job.summary["updates"] + 1
+    assert job is not None and job.state == "succeeded", job.summary.error
+    assert job.summary.updates >= 1 and len(batches) == job.summary.updates + 1
     ((reach, _, _),) = deployed
     noise_free = batches[-1][0]
     assert np.array_equal(reach, noise_free), "the deployed trajectory is the noise-free policy"
