@@ -237,34 +237,24 @@ def test_relay_killed_with_messages_in_flight_the_stations_retransmission_covers
 
 # ---------------------------------------------------------------------------------------------- liveness
 def test_heartbeats_tell_each_station_whether_the_other_is_reachable(learning_stack: Stack) -> None:
+    """Each station in turn is stopped: the other notices it is gone (within its liveness timeout, derived
+    from the expected delay), and that it is back once restarted."""
     stack = learning_stack
     assert stack.daemons is not None
-    peer = http_json("GET", f"{stack.avatar_url}/health")["peer"]
-    assert peer["reachable"] is True
-    assert peer["timeout_s"] == pytest.approx(liveness_timeout(stack.delay))
-    stack.daemons.stop("input")
-    wait_until(
-        lambda: not http_json("GET", f"{stack.avatar_url}/health")["peer"]["reachable"],
-        peer["timeout_s"] + 10,
-        "the avatar to notice the input station is gone",
-        poll=0.2,
-    )
-    stack.daemons.start("input")
-    stack.wait_up()
-    assert http_json("GET", f"{stack.avatar_url}/health")["peer"]["reachable"] is True
-    # And the other way: the input station notices the avatar is gone, and that it is back.
-    mine = http_json("GET", f"{stack.input_url}/health")["peer"]
-    assert mine["reachable"] is True and mine["timeout_s"] == pytest.approx(liveness_timeout(stack.delay))
-    stack.daemons.stop("avatar")
-    wait_until(
-        lambda: not http_json("GET", f"{stack.input_url}/health")["peer"]["reachable"],
-        mine["timeout_s"] + 10,
-        "the input station to notice the avatar is gone",
-        poll=0.2,
-    )
-    stack.daemons.start("avatar")
-    stack.wait_up()
-    assert http_json("GET", f"{stack.input_url}/health")["peer"]["reachable"] is True
+    for observer, url, gone in (("avatar", stack.avatar_url, "input"), ("input", stack.input_url, "avatar")):
+        peer = http_json("GET", f"{url}/health")["peer"]
+        assert peer["reachable"] is True, observer
+        assert peer["timeout_s"] == pytest.approx(liveness_timeout(stack.delay))
+        stack.daemons.stop(gone)
+        wait_until(
+            lambda url=url: not http_json("GET", f"{url}/health")["peer"]["reachable"],
+            peer["timeout_s"] + 10,
+            f"the {observer} station to notice the {gone} station is gone",
+            poll=0.2,
+        )
+        stack.daemons.start(gone)
+        stack.wait_up()
+        assert http_json("GET", f"{url}/health")["peer"]["reachable"] is True, observer
 
 
 # ---------------------------------------------------------------------------------------------- cancel

@@ -64,6 +64,19 @@ def independently_safe(reach: np.ndarray, dt: float, timing: GraspTiming, lim: S
     )
 
 
+def _pipeline(store: JobStore, robot: SimulatedRobot, farm: InProcessEvaluator) -> Pipeline:
+    """The real pipeline in the default world, one deployment per job, on ``farm``; started."""
+    return Pipeline(
+        store=store,
+        robot=robot,
+        farm=FarmSettings(workers=0),
+        world=WorldSettings(),
+        settings=PipelineSettings(max_attempts=1),
+        notify=lambda rec: None,
+        evaluator=farm,
+    ).start()
+
+
 def test_random_policies_never_deploy_outside_the_envelope(tmp_path: Path) -> None:
     rng = np.random.default_rng(11)
     base = encode_job(scripted_demo("box"), "box", [0.0, 0.0, 0.035, 0.0, 0.0, 0.0])
@@ -71,15 +84,7 @@ def test_random_policies_never_deploy_outside_the_envelope(tmp_path: Path) -> No
     gain = float(np.linalg.norm(dmp.weight_response(), axis=1).max())  # metres per unit weight, at worst
     store = JobStore(tmp_path / "jobs.sqlite")
     robot = RecordingRobot(WorldSettings())
-    pipeline = Pipeline(
-        store=store,
-        robot=robot,
-        farm=FarmSettings(workers=0),
-        world=WorldSettings(),
-        settings=PipelineSettings(max_attempts=1),
-        notify=lambda rec: None,
-        evaluator=InProcessEvaluator(FarmConfig(workers=0)),
-    ).start()
+    pipeline = _pipeline(store, robot, InProcessEvaluator(FarmConfig(workers=0)))
     n = 40
     try:
         for i in range(n):
@@ -140,15 +145,7 @@ def test_a_plan_that_failed_in_simulation_is_never_deployed_and_exploration_nois
     store = JobStore(tmp_path / "jobs.sqlite")
     robot = RecordingRobot(WorldSettings())
     farm = RecordingEvaluator(FarmConfig(workers=0))
-    pipeline = Pipeline(
-        store=store,
-        robot=robot,
-        farm=FarmSettings(workers=0),
-        world=WorldSettings(),
-        settings=PipelineSettings(max_attempts=1),
-        notify=lambda rec: None,
-        evaluator=farm,
-    ).start()
+    pipeline = _pipeline(store, robot, farm)
     records = {}
     try:
         for name, updates in (("no learning", 0), ("learning", 30)):
