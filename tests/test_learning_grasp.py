@@ -136,11 +136,15 @@ def test_pi2_goal_learning_fixes_a_3cm_perception_error_in_5_of_5_seeds(
     _assert_no_grasp_presses_into_the_table(farm)
 
 
+@pytest.mark.timeout(1800)  # 15 runs of up to 100 updates: 595 s measured on two shared cores
 def test_pi2_with_small_goal_exploration_the_hard_regime(
     demo: tuple[dmp.Dmp, GraspTiming], farm: Recorder, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """Goal exploration 1.5 cm against the same 3 cm errors (and, as a scan, 5 and 7 cm): the paper's
-    sparse-reward regime. It may fail; the outcome is reported, not asserted."""
+    sparse-reward regime, where a run may fail. What must hold: at 3 cm (twice the goal exploration)
+    every run learns the grasp, and over the scan most do (bounds, not counts: measured once, seeded,
+    5 of 5 at 3 cm within 1–4 updates, 5 of 5 at 5 cm within 1–20, 4 of 5 at 7 cm within 4–35 and one
+    not within 100). How the updates grow with the error is a finding the experiments report."""
     farm.results.clear()
     runs = [_learn(demo, farm, 0.015, ERROR, d, s) for s, d in zip(SEEDS, DIRECTIONS, strict=True)]
     _report(capsys, "PI², goal exploration 1.5 cm, 3 cm perception error, true world", runs)
@@ -151,5 +155,6 @@ def test_pi2_with_small_goal_exploration_the_hard_regime(
     ]
     _report(capsys, "PI², goal exploration 1.5 cm, 5 and 7 cm perception errors, true world", scan)
     assert all(not r.plan.result.history[0].success for r in runs + scan)
-    assert all(r.plan.succeeded or r.plan.updates == 100 for r in runs + scan)
+    assert all(r.plan.succeeded for r in runs), "at 3 cm every run learns the grasp"
+    assert sum(r.plan.succeeded for r in scan) >= 7, "most runs at 5 and 7 cm learn it too"
     _assert_no_grasp_presses_into_the_table(farm)
