@@ -31,6 +31,8 @@ grasp-demo: $(STAMP)
 # cores this is shorter than one process (measured here under a shared load average of 8-12: 21 min, one process 25).
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/mypy
 	$(PY) -m pytest -n 2 --dist loadfile
 
 slow: $(STAMP)
@@ -55,6 +57,7 @@ experiments-full: $(STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/mypy
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache

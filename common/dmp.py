@@ -300,7 +300,7 @@ class Dmp:
         return replace(self, params=replace(self.params, formulation=formulation))
 
     # ------------------------------------------------------------------ plain arrays
-    def to_arrays(self) -> dict[str, Array | float | str]:
+    def to_arrays(self) -> dict[str, Array | float | str | None]:
         """Plain numbers and arrays (what the wire message carries); inverse of :meth:`from_arrays`."""
         return {
             "weights": self.weights.copy(),

@@ -132,9 +132,7 @@ class Relay:
             for direction in ("up", "down"):
                 src, dst = self._sessions[_FROM[direction]], self._sessions[_TO[direction]]
                 self._probes[direction] = dst.declare_publisher(_PATTERN[direction])
-                self._keep.append(
-                    src.declare_subscriber(_PATTERN[direction], self._callback(direction))  # type: ignore[arg-type]
-                )
+                self._keep.append(src.declare_subscriber(_PATTERN[direction], self._callback(direction)))
             for session in self._sessions.values():
                 self._keep.append(session.declare_queryable(keys.NETEM_STATS, self._on_stats_query))
         except BaseException:

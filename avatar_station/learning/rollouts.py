@@ -68,6 +68,7 @@ class RollOuts:
             if t.ndim != 3 or t.shape[0] != b or t.shape[2] != N_DIMS:
                 raise ValueError(f"roll-out trajectories must have shape ({b}, N, 6), got {t.shape}")
             object.__setattr__(self, "trajectories", _array(t, "roll-out trajectories", t.shape))
+            assert self.action_std is not None  # checked just above: they go together
             std = _array(self.action_std, "action_std", (b, N_DIMS), non_negative=True)
             object.__setattr__(self, "action_std", std)
 
@@ -92,8 +93,8 @@ class RollOuts:
             raise ValueError("cannot mix parameter-space and action-space roll-outs")
         traj = act = None
         if has_traj.pop():
-            traj = np.concatenate([p.trajectories for p in parts])  # type: ignore[misc]
-            act = np.concatenate([p.action_std for p in parts])  # type: ignore[misc]
+            traj = np.concatenate([p.trajectories for p in parts])
+            act = np.concatenate([p.action_std for p in parts])
         return RollOuts(
             np.concatenate([p.weights for p in parts]),
             np.concatenate([p.goals for p in parts]),
