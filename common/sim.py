@@ -25,6 +25,13 @@ Outcome (:class:`GraspResult`, one entry per roll-out):
 - ``max_table_force``: the largest net hand–table contact force over the roll-out (newtons);
 - ``max_object_force``: the largest net hand–object force (reported, not judged: a fingertip that lands on
   the object's edge during the descent can briefly exceed 100 N and still end in a good grasp);
+- ``contact_onset``: per finger ``(B, 5)``, the first physics step (0-based, from the start of the
+  roll-out) at which its contact sensor saw the target, ``-1`` if it never touched it; the step ends at
+  ``(k + 1) · timestep`` seconds (:func:`onset_times`);
+- ``contact_hand``: the hand's (tool point's) measured position ``(B, 3)`` at the first step any finger
+  touched the target (its position at the first step when none did: ``contact_onset`` tells which);
+- ``object_end_quat``: the target's orientation ``(w, x, y, z)`` at the end (with ``object_end``, where an
+  attempt left it: the push a failed grasp gave it, and whether it tipped over);
 - ``success``: lifted by at least ``LIFT_SUCCESS``, held by the thumb and at least one finger at the end,
   and ``max_table_force ≤ TABLE_FORCE_LIMIT`` (physically valid grasps only);
 - arm scene only (``None`` in the floating scene): ``ik_error``/``ik_rot_error``, the largest position
@@ -115,6 +122,9 @@ class GraspResult:
     success: BoolArray
     object_start: Array
     object_end: Array
+    contact_onset: IntArray
+    contact_hand: Array
+    object_end_quat: Array
     ik_error: Array | None = None
     ik_rot_error: Array | None = None
     joint_margin: Array | None = None
@@ -352,10 +362,35 @@ def simulate_reference(
     return sensordata, states
 
 
+def finger_contacts(scene: Scene, sensordata: Array) -> BoolArray:
+    """Per finger and step, whether it touches the target ``(B, nstep, 5)`` (from its contact sensor)."""
+    return sensordata[:, :, scene.finger_contact_adr] > 0
+
+
+def first_steps(flags: BoolArray) -> IntArray:
+    """The first index along axis 1 where ``flags`` ``(B, nstep, ...)`` is true, ``-1`` where it never is."""
+    first = np.argmax(flags, axis=1)
+    return np.where(flags.any(axis=1), first, -1).astype(np.int64)
+
+
+def onset_times(onset_steps: ArrayLike, step: float = TIMESTEP) -> Array:
+    """Contact onset steps (``-1`` never) as seconds from the start, ``inf`` for never: step ``k`` ends at
+    ``(k + 1) · step``, the time the contact is first seen."""
+    k = np.asarray(onset_steps)
+    return np.where(k >= 0, (k + 1.0) * step, np.inf)
+
+
 def evaluate(scene: Scene, sensordata: Array, close_step: int, *, ik: IkReport | None = None) -> GraspResult:
     """Reduce recorded sensor data ``(B, nstep, nsensordata)`` to the grasp outcome (with the arm's
     inverse-kinematics residuals ``ik``, when there is an arm)."""
-    contacts = sensordata[:, :, scene.finger_contact_adr] > 0  # (B, nstep, 5)
+    contacts = finger_contacts(scene, sensordata)  # (B, nstep, 5)
+    onset = first_steps(contacts)
+    touched = onset.max(axis=-1) >= 0
+    first = np.where(onset >= 0, onset, contacts.shape[1]).min(axis=-1)
+    first = np.where(touched, first, 0)
+    hand = sensordata[:, :, scene.hand_pos_adr : scene.hand_pos_adr + 3]
+    contact_hand = hand[np.arange(hand.shape[0]), first]
+    quat = sensordata[:, -1, scene.object_quat_adr : scene.object_quat_adr + 4]
     fingers = contacts[:, close_step:, :].sum(axis=-1).max(axis=-1)
     end = contacts[:, -1, :]
     adr = scene.table_force_adr
@@ -378,6 +413,9 @@ def evaluate(scene: Scene, sensordata: Array, close_step: int, *, ik: IkReport |
         success=success,
         object_start=start,
         object_end=stop,
+        contact_onset=onset,
+        contact_hand=contact_hand,
+        object_end_quat=quat.copy(),
         ik_error=None if ik is None else ik.position_error,
         ik_rot_error=None if ik is None else ik.rotation_error,
         joint_margin=None if ik is None else ik.joint_margin,

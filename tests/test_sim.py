@@ -17,6 +17,8 @@ from common.sim import (
     GraspTiming,
     build_episode,
     evaluate,
+    finger_contacts,
+    onset_times,
     simulate_reference,
 )
 
@@ -185,3 +187,46 @@ def test_evaluate_reads_the_sensors(box: BoxSetup) -> None:
         "ring": False,
         "little": False,
     }
+
+
+def test_evaluate_reports_each_fingers_contact_onset_and_the_hand_at_first_contact(box: BoxSetup) -> None:
+    scene, _, _ = box
+    n = 20
+    data = np.zeros((3, n, scene.model.nsensordata))
+    hand = scene.hand_pos_adr
+    data[:, :, hand] = np.arange(n) * 0.01  # the hand's x says which step it is
+    data[:, :, hand + 2] = 0.3
+    data[:, -1, scene.object_quat_adr] = 1.0
+    data[0, 10:, scene.finger_contact_adr[[0, 2]]] = 1.0  # thumb and middle from step 10 on
+    data[0, 14:16, scene.finger_contact_adr[4]] = 1.0  # the little finger briefly, at steps 14-15
+    data[1, 7, scene.finger_contact_adr[1]] = 3.0  # the index alone, at step 7 only
+    r = evaluate(scene, data, close_step=8)  # roll-out 2 never touches the object
+    assert r.contact_onset.tolist() == [[10, -1, 10, -1, 14], [-1, 7, -1, -1, -1], [-1] * 5]
+    assert r.contact_hand[:, 0] == pytest.approx([0.10, 0.07, 0.0])  # at the first contact (none: step 0)
+    assert r.contact_hand[:, 2] == pytest.approx([0.3] * 3)
+    assert r.object_end_quat.tolist() == [[1.0, 0.0, 0.0, 0.0]] * 3
+    times = onset_times(r.contact_onset[0], 0.002)
+    assert times[:3] == pytest.approx([0.022, np.inf, 0.022]) and times[4] == pytest.approx(0.030)
+
+
+def test_a_real_rollouts_onsets_are_where_its_contact_sensors_first_fire(
+    box: BoxSetup, simulator: GraspSimulator
+) -> None:
+    """The box 3 cm towards the thumb: the thumb lands on it during the descent, the fingers only when the
+    hand closes; the reduced onsets and hand position agree with the raw per-step sensor data."""
+    scene, policy, timing = box
+    objects = np.repeat(scene.target_pose[None], 2, axis=0)
+    objects[1, 1] -= 0.03
+    episode = build_episode(scene, _batch(policy, 2), policy.dt, timing, objects)
+    sensordata, _ = simulator.rollout(episode)
+    r = evaluate(scene, sensordata, episode.close_step)
+    contacts = finger_contacts(scene, sensordata)
+    for b in range(2):
+        for f in range(5):
+            fired = np.flatnonzero(contacts[b, :, f])
+            assert r.contact_onset[b, f] == (fired[0] if fired.size else -1)
+        first = min(k for k in r.contact_onset[b] if k >= 0)
+        assert np.array_equal(r.contact_hand[b], sensordata[b, first, scene.hand_pos_adr : scene.hand_pos_adr + 3])
+    assert r.contact_onset[1, 0] < episode.close_step < r.contact_onset[1, 1:].min()  # thumb first
+    assert np.all(r.contact_onset[0] >= episode.close_step)  # at the demonstrated pose: only when closing
+    assert np.allclose(np.linalg.norm(r.object_end_quat, axis=1), 1.0)
