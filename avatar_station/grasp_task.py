@@ -5,17 +5,23 @@ The task (:class:`GraspTask`) implements the learning loop's ``Task`` protocol o
 the grasp after it, and scored with ``common.cost``::
 
     q_t = w_a ‖ẍ_t‖² dt                  state cost per DMP step (the learners add ½ θᵀRθ dt themselves)
-    φ   = Φ + P_table,  Φ = 1 − N_fingers / 5,  P_table = w_F min(F_max / F_limit, 2)²
+    φ   = Φ + P_table + P_env,  Φ = 1 − N_fingers / 5,  P_table = w_F min(F_max / F_limit, 2)²
 
-Success is the simulator's: lifted, held by the thumb and a finger, and no hand–table force above the
-limit (physically valid grasps only). The learned goal is bounded (:func:`grasp_goal_bounds`).
+Success is the simulator's (lifted, held by the thumb and a finger, and no hand–table force above the
+limit: physically valid grasps only) **and** the safety envelope's (``avatar_station.safety``): a
+roll-out whose commanded motion the envelope would refuse before a deployment (workspace, table
+clearance, speed, acceleration) is no success, and ``P_env`` (``common.cost``) says so in its cost, so
+what learning returns is deployable. The learned goal is bounded (:func:`grasp_goal_bounds`).
 
 Learning worlds (DESIGN §2 step 6), where the object stands in each roll-out (:class:`LearningWorld`):
 
 - ``perceived``: at the pose the avatar perceives now;
 - ``randomized``: drawn per roll-out from the perception uncertainty around the perceived pose,
   deterministically from the roll-out's seed (learning a grasp robust to the uncertainty);
-- ``true``: at its true pose (the paper's evaluation mode, standing in for learning on the robot).
+- ``true``: at its true pose (the paper's evaluation mode, standing in for learning on the robot);
+- ``belief``: drawn per roll-out by weight from the avatar's belief about the object
+  (:class:`~avatar_station.belief.Belief`, DESIGN §9), deterministically from the roll-out's seed; the
+  noise-free policy is checked on several draws (robust success, as in ``randomized``).
 
 :func:`learn_grasp` is what the avatar pipeline and the experiments call: the received DMP decoded for the
 perceived object and the hand's start (goal transform), then the learning loop on the farm until the
@@ -36,6 +42,7 @@ from typing import Any, Final
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from avatar_station.belief import Belief
 from avatar_station.farm.base import Evaluator
 from avatar_station.learning import (
     ExplorationSettings,
@@ -49,7 +56,7 @@ from avatar_station.learning import (
     learner_implementation,
 )
 from avatar_station.learning.loop import LearnerSettings
-from avatar_station.safety import SafetyLimits
+from avatar_station.safety import EnvelopeBatch, SafetyLimits, check_deployments
 from common.cost import CostTerms, CostWeights, rollout_cost
 from common.dmp import Dmp
 from common.messages import TaskSettings
@@ -60,7 +67,11 @@ from common.workspace import check_pose
 
 Array = NDArray[np.float64]
 World = str
-"""A learning world's name (``common.vocabulary.WORLDS``)."""
+"""A learning world's name (``common.vocabulary.WORLDS``, or :data:`BELIEF_WORLD`)."""
+BELIEF_WORLD = "belief"
+"""Roll-outs drawn from the avatar's belief (DESIGN §9). Not in ``common.vocabulary.WORLDS`` yet: no job
+and no config can ask for it until the pipeline holds a belief about the object; the grasp task takes it."""
+ROBUST_WORLDS: tuple[str, ...] = ("randomized", BELIEF_WORLD)  # their check runs on several draws
 TILT_BOUND = 0.15  # rad: roll and pitch of the learned goal stay this close to the decoded top grasp
 MIN_XY_BOUND = 0.02  # m: the learned goal may always move this far in x and y
 MIN_YAW_BOUND = 0.15  # rad: … and turn this far in yaw
@@ -91,15 +102,22 @@ class LearningWorld:
     perceived: Array
     true: Array | None = None
     uncertainty: PerceptionUncertainty = field(default_factory=PerceptionUncertainty)
+    belief: Belief | None = None
 
     def __post_init__(self) -> None:
-        if self.kind not in WORLDS:
-            raise ValueError(f"learning world must be one of {WORLDS.names()}, got {self.kind!r}")
+        if self.kind not in WORLDS and self.kind != BELIEF_WORLD:
+            raise ValueError(
+                f"learning world must be one of {(*WORLDS.names(), BELIEF_WORLD)}, got {self.kind!r}"
+            )
         object.__setattr__(self, "perceived", check_pose("perceived pose", self.perceived))
         if self.true is not None:
             object.__setattr__(self, "true", check_pose("true pose", self.true))
         elif self.kind == "true":
             raise ValueError("the 'true' learning world needs the object's true pose")
+        if self.belief is not None and not isinstance(self.belief, Belief):
+            raise ValueError(f"belief must be a Belief, got {type(self.belief).__name__}")
+        if self.kind == BELIEF_WORLD and self.belief is None:
+            raise ValueError("the 'belief' learning world needs the avatar's belief about the object")
 
     def object_poses(self, seeds: ArrayLike) -> Array:
         """The object's pose ``(B, 6)`` for roll-outs with ``seeds`` ``(B,)``."""
@@ -109,6 +127,9 @@ class LearningWorld:
         if self.kind == "true":
             assert self.true is not None
             return np.repeat(self.true[None], s.shape[0], axis=0)
+        if self.kind == BELIEF_WORLD:
+            assert self.belief is not None
+            return self.belief.poses(s)
         poses = np.repeat(self.perceived[None], s.shape[0], axis=0)
         if self.kind == "randomized":
             u = self.uncertainty
@@ -157,13 +178,17 @@ class GraspTask:
 
     ``evaluator`` runs the roll-outs, ``target`` names the object, ``timing`` the grasp after the reach,
     ``world`` places the object per roll-out, ``bounds`` limits the learned goal (``None``: unbounded),
-    ``cost`` weighs acceleration and table force (its control weight is ignored: the learners add it).
+    ``cost`` weighs acceleration, table force and envelope excess (its control weight is ignored: the
+    learners add it). ``envelope``: the safety envelope's limits every roll-out must keep to count as a
+    success (``True``: the default :class:`~avatar_station.safety.SafetyLimits`, what the pipeline
+    deploys through; ``False``: not judged, the behaviour before the envelope was a constraint).
 
-    In the ``randomized`` world one draw of the object pose says little about whether the noise-free
-    policy (row 0, the loop's stopping test) is robust: a lucky draw would stop learning at once. With
-    ``check_draws > 1`` row 0 is therefore simulated against that many draws (from its seed); its success
-    is "succeeds in at least ``check_success`` of them", its costs and metrics are their means, and the
-    metric ``success_rate`` says how often it grasped. Exploration roll-outs keep one draw each.
+    In the ``randomized`` and ``belief`` worlds one draw of the object pose says little about whether the
+    noise-free policy (row 0, the loop's stopping test) is robust: a lucky draw would stop learning at
+    once. With ``check_draws > 1`` row 0 is therefore simulated against that many draws (from its seed);
+    its success is "succeeds in at least ``check_success`` of them", its costs and metrics are their
+    means, and the metric ``success_rate`` says how often it grasped. Exploration roll-outs keep one draw
+    each.
     """
 
     def __init__(
@@ -177,7 +202,10 @@ class GraspTask:
         cost: CostWeights | None = None,
         check_draws: int = 1,
         check_success: float = 1.0,
+        envelope: SafetyLimits | bool = True,
     ) -> None:
+        if not isinstance(envelope, SafetyLimits | bool):
+            raise ValueError(f"envelope must be SafetyLimits or a bool, got {type(envelope).__name__}")
         if not isinstance(timing, GraspTiming):
             raise ValueError(f"timing must be a GraspTiming, got {type(timing).__name__}")
         if not isinstance(check_draws, int) or isinstance(check_draws, bool) or check_draws < 1:
@@ -190,8 +218,11 @@ class GraspTask:
         self.world = world
         self.bounds = bounds
         self.cost = cost or CostWeights()
-        self.check_draws = check_draws if world.kind == "randomized" else 1
+        self.check_draws = check_draws if world.kind in ROBUST_WORLDS else 1
         self.check_success = float(check_success)
+        self.envelope: SafetyLimits | None = (
+            envelope if isinstance(envelope, SafetyLimits) else SafetyLimits() if envelope else None
+        )
 
     def goal_bounds(self) -> GoalBounds | None:
         return self.bounds
@@ -204,7 +235,9 @@ class GraspTask:
             draws = np.random.default_rng(int(s[0])).integers(0, 2**32, size=m, dtype=np.int64)
             traj = np.concatenate([np.repeat(traj[:1], m, axis=0), traj[1:]])
             s = np.concatenate([draws, s[1:]])
-        result, terms = self.simulate(times, traj, s)
+        result, terms, judged = self._simulate(times, traj, s)
+        deployable = None if judged is None else judged.ok
+        grasped = result.success if deployable is None else result.success & deployable
         metrics = {
             "fingers": result.fingers.astype(float),
             "fingers_end": result.fingers_end.astype(float),
@@ -214,28 +247,50 @@ class GraspTask:
             "max_object_force": result.max_object_force,
             "table_penalty": terms.table,
             "accel": terms.accel,
-            "success_rate": result.success.astype(float),
+            "success_rate": grasped.astype(float),
         }
+        if deployable is not None:
+            metrics["envelope_penalty"] = np.asarray(terms.envelope, dtype=float)
+            metrics["deployable"] = deployable.astype(float)
         for name in OPTIONAL_METRICS:  # the arm scene's inverse-kinematics residuals, when present
             value = getattr(result, name, None)
             if value is not None:
                 metrics[name] = np.asarray(value, dtype=float)
         metrics = {k: _first_mean(v, m) for k, v in metrics.items()}
-        success = result.success[m - 1 :].copy()
+        success = grasped[m - 1 :].copy()
         success[0] = metrics["success_rate"][0] >= self.check_success
         return TaskResult(terms.accel_steps[m - 1 :], _first_mean(terms.terminal, m), success, metrics)
 
     def simulate(
         self, times: ArrayLike, trajectories: ArrayLike, seeds: ArrayLike
     ) -> tuple[GraspResult, CostTerms]:
-        """The raw outcome and cost terms of a batch, one object pose per roll-out (from its seed)."""
+        """The raw outcome and cost terms of a batch, one object pose per roll-out (from its seed); the
+        terms include the envelope's penalty when the task judges the envelope."""
+        result, terms, _ = self._simulate(times, trajectories, seeds)
+        return result, terms
+
+    def _simulate(
+        self, times: ArrayLike, trajectories: ArrayLike, seeds: ArrayLike
+    ) -> tuple[GraspResult, CostTerms, EnvelopeBatch | None]:
         _, traj, s, dt = self._check(times, trajectories, seeds)
         objects = self.world.object_poses(s)
         result = self.evaluator.evaluate(self.target, traj, dt, self.timing, objects)
         if len(result) != traj.shape[0]:
             raise RuntimeError(f"the evaluator returned {len(result)} results for {traj.shape[0]} roll-outs")
-        terms = rollout_cost(traj, dt, result.fingers, result.max_table_force, cost=self.cost)
-        return result, terms
+        judged = None if self.envelope is None else self.judge(traj, dt)
+        terms = rollout_cost(
+            traj,
+            dt,
+            result.fingers,
+            result.max_table_force,
+            cost=self.cost,
+            envelope_excess=None if judged is None else judged.total_excess,
+        )
+        return result, terms, judged
+
+    def judge(self, trajectories: Array, dt: float) -> EnvelopeBatch:
+        """The safety envelope's verdict on each roll-out's whole commanded motion (reach, close, lift)."""
+        return check_deployments(trajectories, dt, self.timing, self.envelope)
 
     @staticmethod
     def _check(
@@ -305,7 +360,9 @@ class GraspLearning:
       stopping test checks the noise-free policy on ``check_draws`` = 8 draws and asks for a grasp in
       ``check_success`` = 75 % of them (one draw would stop on luck). Measured with a 3 cm position
       uncertainty, learning there does not make the grasp more robust than the DMP decoded at the
-      perceived pose (which is centred in the uncertainty); with 1.5 cm the DMP alone passes the check.
+      perceived pose (which is centred in the uncertainty); with 1.5 cm the DMP alone passes the check;
+    - ``envelope``: a roll-out the safety envelope would refuse is no success and pays ``P_env``
+      (module docstring), so the plan learning returns is one the pipeline can deploy.
 
     The field names are the project's names for these settings (the learning loop, the exploration and
     the experiments use the same ones). A job's wire settings (``common.messages.TaskSettings``, schema
@@ -332,10 +389,11 @@ class GraspLearning:
     check_draws: int = 8
     check_success: float = 0.75
     learner_settings: LearnerSettings | None = None
+    envelope: bool = True
 
     def __post_init__(self) -> None:
-        if self.world not in WORLDS:
-            raise ValueError(f"world must be one of {WORLDS.names()}, got {self.world!r}")
+        if self.world not in WORLDS and self.world != BELIEF_WORLD:
+            raise ValueError(f"world must be one of {(*WORLDS.names(), BELIEF_WORLD)}, got {self.world!r}")
         for name in (
             "goal_std",
             "goal_z_std",
@@ -358,6 +416,8 @@ class GraspLearning:
             )
         if not (isinstance(self.check_success, int | float) and 0.0 < self.check_success <= 1.0):
             raise ValueError(f"GraspLearning.check_success must be in (0, 1], got {self.check_success!r}")
+        if not isinstance(self.envelope, bool):
+            raise ValueError(f"GraspLearning.envelope must be true or false, got {self.envelope!r}")
         self.loop_settings()  # validates the rest (learner, counts, goal learning only if it can)
 
     @classmethod
@@ -406,7 +466,8 @@ class GraspLearning:
 class GraspSetup:
     """What the avatar knows when it plans: the object (name or kind), where the hand is now, where the
     object stood at demo time, where it is perceived now (and truly is, for the ``true`` world), how
-    uncertain the perception is, and the grasp timing that came with the demonstration."""
+    uncertain the perception is, the grasp timing that came with the demonstration, and (for the
+    ``belief`` world) the avatar's belief about the object (:func:`belief_setup` makes such a setup)."""
 
     target: str
     hand_start: Array
@@ -415,6 +476,7 @@ class GraspSetup:
     timing: GraspTiming
     true_pose: Array | None = None
     uncertainty: PerceptionUncertainty = field(default_factory=PerceptionUncertainty)
+    belief: Belief | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "target", resolve_object(self.target))
@@ -428,7 +490,24 @@ class GraspSetup:
             raise ValueError(f"uncertainty must be a PerceptionUncertainty, got {self.uncertainty!r}")
 
     def world(self, kind: World) -> LearningWorld:
-        return LearningWorld(kind, self.perceived_pose, self.true_pose, self.uncertainty)
+        return LearningWorld(kind, self.perceived_pose, self.true_pose, self.uncertainty, self.belief)
+
+
+def belief_setup(setup: GraspSetup, belief: Belief) -> GraspSetup:
+    """``setup`` planned from ``belief``: the grasp decoded for the belief's mean pose, the learned goal
+    bounded by its spread (:func:`grasp_goal_bounds`: ``bound_sigmas`` standard deviations, at least
+    ``MIN_XY_BOUND``), and the ``belief`` world's draws taken from it. The true pose is dropped: a plan
+    from the belief never needs it."""
+    if not isinstance(belief, Belief):
+        raise ValueError(f"belief must be a Belief, got {type(belief).__name__}")
+    std = belief.std
+    return replace(
+        setup,
+        perceived_pose=belief.mean_pose(),
+        true_pose=None,
+        uncertainty=PerceptionUncertainty(position=float(max(std[0], std[1])), yaw=float(std[2])),
+        belief=belief,
+    )
 
 
 Progress = Callable[[UpdateReport, LearningLoop], None]
@@ -510,6 +589,7 @@ def grasp_problem(
         bounds=bounds,
         check_draws=learning.check_draws,
         check_success=learning.check_success,
+        envelope=learning.envelope,
     )
     return GraspProblem(decoded, task, learning.loop_settings(), bounds)
 

@@ -220,12 +220,15 @@ class Pipeline:
         while len(attempts) < max_attempts:
             plan = self._plan(job, setup, attempts)
             attempt, timings = self._record_plan(job, plan, len(attempts))
+            attempt, safety = self._guard(job, plan, attempt)
             if not plan.succeeded:
                 n = plan.updates
-                error = f"no successful grasp in simulation within {n} updates in the {plan.world} world"
+                refused = "" if safety.ok else f"; the safety envelope would refuse its plan: {safety.reason}"
+                error = (
+                    f"no successful grasp in simulation within {n} updates in the {plan.world} world{refused}"
+                )
                 self._finish(job, JobState.FAILED, [*attempts, attempt], timings, error=error)
                 return
-            attempt, safety = self._guard(job, plan, attempt)
             if not safety.ok:
                 error = f"the safety envelope rejected the trajectory: {safety.reason}"
                 self._finish(job, JobState.FAILED, [*attempts, attempt], timings, error=error)

@@ -14,11 +14,17 @@ the DMP produced plus the closing and lift phases), sampled at a fixed step:
 Exploration noise never reaches the robot unchecked: the pipeline deploys only the noise-free policy, and
 even that passes through :func:`check_trajectory`. A rejected trajectory is reported with every violated
 limit, the worst value and where it happens.
+
+The same limits are constraints inside the simulation check and the learning (a plan the envelope would
+refuse is no success): :func:`check_deployments` judges a whole batch of roll-outs at once, exactly as
+:func:`check_deployment` judges one, and says per roll-out how far beyond each limit it goes
+(:class:`EnvelopeBatch`, the grasp task's penalty term).
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
+from typing import ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -93,6 +99,82 @@ def check_deployment(
     poses, _grip, _n = commanded_poses(np.asarray(reach, dtype=float)[None], dt, timing)
     every = max(round(CHECK_STEP / TIMESTEP), 1)
     return check_trajectory(poses[0, ::every], every * TIMESTEP, limits)
+
+
+@dataclass(frozen=True, eq=False)
+class EnvelopeBatch:
+    """A batch of ``B`` deployments judged against the envelope: ``ok`` ``(B,)``; ``excess`` per limit
+    ``{name: (B,)}``, how far beyond the bound the worst sample goes as a fraction of the limit's
+    :attr:`SCALES` (0 inside; the workspace and table clearance in units of 10 cm and of ``min_height``,
+    speeds and accelerations relative to their bound); ``peaks`` as :class:`SafetyReport` has them."""
+
+    ok: NDArray[np.bool_]
+    excess: dict[str, Array]
+    peaks: dict[str, Array]
+
+    LIMITS: ClassVar[tuple[str, ...]] = (
+        "workspace",
+        "table clearance",
+        "speed",
+        "acceleration",
+        "angular speed",
+        "angular acceleration",
+    )
+    WORKSPACE_SCALE: ClassVar[float] = 0.1
+
+    @property
+    def total_excess(self) -> Array:
+        """``Σ_l excess_l`` ``(B,)``."""
+        return np.sum([self.excess[name] for name in self.LIMITS], axis=0)
+
+    def violated(self, i: int) -> list[str]:
+        """The limits roll-out ``i`` breaks."""
+        return [name for name in self.LIMITS if self.excess[name][i] > 0]
+
+
+def check_deployments(
+    reaches: ArrayLike, dt: float, timing: GraspTiming | None = None, limits: SafetyLimits | None = None
+) -> EnvelopeBatch:
+    """:func:`check_deployment` for a batch of reaches ``(B, N, 6)`` at step ``dt`` (the same commanded
+    motion at the same command rate, the same limits and differences): ``ok[i]`` equals
+    ``check_deployment(reaches[i], dt, timing, limits).ok``. Non-finite reaches are refused with
+    ``ValueError`` (as by :func:`~common.sim.commanded_poses`)."""
+    lim = limits or SafetyLimits()
+    r = np.asarray(reaches, dtype=float)
+    if r.ndim != 3 or r.shape[2] != 6:
+        raise ValueError(f"reaches must have shape (B, N, 6), got {r.shape}")
+    poses, _grip, _n = commanded_poses(r, dt, timing)
+    every = max(round(CHECK_STEP / TIMESTEP), 1)
+    p = poses[:, ::every]
+    h = every * TIMESTEP
+    if p.shape[1] < 3:
+        raise ValueError(f"a deployment needs at least 3 samples at the command rate, got {p.shape[1]}")
+    low, high = np.asarray(lim.workspace_low), np.asarray(lim.workspace_high)
+    below = np.max(low[None, None, :] - p[:, :, :3], axis=1)  # (B, 3): the worst excursion per axis
+    above = np.max(p[:, :, :3] - high[None, None, :], axis=1)
+    workspace = np.sum(np.maximum(below, 0.0) + np.maximum(above, 0.0), axis=1)
+    z_min = p[:, :, 2].min(axis=1)
+    clearance = np.maximum(lim.min_height - z_min, 0.0)
+    peaks: dict[str, Array] = {"min_height": z_min}
+    excess: dict[str, Array] = {
+        "workspace": workspace / EnvelopeBatch.WORKSPACE_SCALE,
+        "table clearance": clearance / lim.min_height if lim.min_height > 0 else clearance,
+    }
+    angles = np.unwrap(p[:, :, 3:6], axis=1)
+    for name, series, bound_v, bound_a in (
+        ("", p[:, :, :3], lim.max_speed, lim.max_acceleration),
+        ("angular ", angles, lim.max_angular_speed, lim.max_angular_acceleration),
+    ):
+        vel = np.diff(series, axis=1) / h
+        acc = np.diff(vel, axis=1) / h
+        speed = np.linalg.norm(vel, axis=2).max(axis=1)
+        accel = np.linalg.norm(acc, axis=2).max(axis=1)
+        peaks[f"{name}speed".replace(" ", "_")] = speed
+        peaks[f"{name}acceleration".replace(" ", "_")] = accel
+        excess[f"{name}speed"] = np.maximum(speed - bound_v, 0.0) / bound_v
+        excess[f"{name}acceleration"] = np.maximum(accel - bound_a, 0.0) / bound_a
+    inside = ~np.any([excess[name] > 0 for name in EnvelopeBatch.LIMITS], axis=0)
+    return EnvelopeBatch(ok=inside, excess=excess, peaks=peaks)
 
 
 def check_trajectory(poses: ArrayLike, dt: float, limits: SafetyLimits | None = None) -> SafetyReport:

@@ -3,7 +3,8 @@
 ::
 
     J = φ + Σ_t q_t,        q_t = (w_a ‖ẍ_t‖² + ½ θ_tᵀ R θ_t) dt
-    φ = Φ + P_table,        Φ = 1 − N_fingers / 5,        P_table = w_F min((F_max / F_limit)², 4)
+    φ = Φ + P_table + P_env,  Φ = 1 − N_fingers / 5,      P_table = w_F min((F_max / F_limit)², 4)
+    P_env = w_E min(1 + E, 4) if E > 0 else 0
 
 - ``ẍ_t`` is the commanded tool-point acceleration of the 6-D trajectory (second differences on its grid,
   the trajectory taken at rest before its start and after its end), in m/s² and rad/s² alike.
@@ -29,6 +30,13 @@ incidental touch cost almost nothing (7 N, a goal 1.5 cm too low: 0.04); the pen
 limit (2.0, more than any ``Φ``), so one roll-out that slams into the table (a goal 8 cm too low: 820 N)
 cannot flatten the cost range PI² normalises by. ``R`` defaults to 0: the learners add the control cost
 themselves.
+
+- ``P_env`` prices a roll-out the safety envelope would refuse (``avatar_station.safety``: workspace,
+  table clearance, speed and acceleration): ``E`` is its summed excess beyond the limits, each relative to
+  its bound (``safety.EnvelopeBatch``). Any violation costs at least ``w_E`` (0.5 by default, like a table
+  force at the limit: more than two fingers), so a plan that grasps in simulation but cannot be deployed
+  never ties with one that can; the penalty grows with the excess and saturates at 4 ``w_E``. Without an
+  envelope excess (``None``) the term is 0.
 """
 
 from __future__ import annotations
@@ -46,21 +54,25 @@ TABLE_FORCE_LIMIT = 25.0  # N; above it a grasp is not physically valid (the sim
 ACCEL_WEIGHT = 0.002
 TABLE_WEIGHT = 0.5
 TABLE_RATIO_CAP = 2.0  # the penalty stops growing at twice the force limit
+ENVELOPE_WEIGHT = 0.5
+ENVELOPE_CAP = 4.0  # P_env stops growing at 4 w_E
 
 
 @dataclass(frozen=True)
 class CostWeights:
     """The weights of :func:`rollout_cost`: ``accel`` is ``w_a`` (s³/m², s³/rad²); ``control`` is ``R`` (a
-    scalar or the diagonal ``(K,)``); ``table`` is ``w_F``; ``force_limit`` is ``F_limit`` (N)."""
+    scalar or the diagonal ``(K,)``); ``table`` is ``w_F``; ``force_limit`` is ``F_limit`` (N);
+    ``envelope`` is ``w_E``."""
 
     accel: float = ACCEL_WEIGHT
     control: float | tuple[float, ...] = 0.0
     table: float = TABLE_WEIGHT
     force_limit: float = TABLE_FORCE_LIMIT
     projected: bool = False
+    envelope: float = ENVELOPE_WEIGHT
 
     def __post_init__(self) -> None:
-        for name in ("accel", "table"):
+        for name in ("accel", "table", "envelope"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"cost weight {name} must be finite and non-negative, got {value!r}")
@@ -78,7 +90,8 @@ class CostWeights:
 @dataclass(frozen=True)
 class CostTerms:
     """The cost of ``B`` roll-outs, term by term. Per-step arrays ``(B, N)`` are already multiplied by
-    ``dt``; their sums over steps are the scalar terms ``(B,)``."""
+    ``dt``; their sums over steps are the scalar terms ``(B,)``. ``envelope`` is ``P_env`` (zeros when
+    no envelope was judged)."""
 
     fingers: Array
     table: Array
@@ -86,15 +99,19 @@ class CostTerms:
     control_steps: Array
     accel: Array = field(init=False)
     control: Array = field(init=False)
+    envelope: Array | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "accel", self.accel_steps.sum(axis=-1))
         object.__setattr__(self, "control", self.control_steps.sum(axis=-1))
+        if self.envelope is None:
+            object.__setattr__(self, "envelope", np.zeros_like(self.fingers))
 
     @property
     def terminal(self) -> Array:
-        """``φ = Φ + P_table`` ``(B,)``: what PI² adds at the last step."""
-        return self.fingers + self.table
+        """``φ = Φ + P_table + P_env`` ``(B,)``: what PI² adds at the last step."""
+        assert self.envelope is not None
+        return self.fingers + self.table + self.envelope
 
     @property
     def state_steps(self) -> Array:
@@ -134,6 +151,18 @@ def table_penalty(max_force: ArrayLike, weights: CostWeights | None = None) -> A
     if f.ndim != 1 or not np.all(np.isfinite(f)) or np.any(f < 0):
         raise ValueError(f"max_force must be a 1-D array of non-negative finite forces, got shape {f.shape}")
     return w.table * np.minimum(f / w.force_limit, TABLE_RATIO_CAP) ** 2
+
+
+def envelope_penalty(excess: ArrayLike, weights: CostWeights | None = None) -> Array:
+    """``P_env = w_E min(1 + E, 4)`` where ``E > 0``, else 0, ``(B,)`` for summed envelope excesses ``E``
+    ``(B,)`` (``avatar_station.safety.EnvelopeBatch.total_excess``)."""
+    w = weights or CostWeights()
+    e = np.asarray(excess, dtype=float)
+    if e.ndim != 1 or not np.all(np.isfinite(e)) or np.any(e < 0):
+        raise ValueError(
+            f"envelope excess must be a 1-D array of non-negative finite values, got shape {e.shape}"
+        )
+    return np.where(e > 0, w.envelope * np.minimum(1.0 + e, ENVELOPE_CAP), 0.0)
 
 
 def acceleration_steps(poses: ArrayLike, dt: float) -> Array:
@@ -177,10 +206,12 @@ def rollout_cost(
     weights: ArrayLike | None = None,
     features: ArrayLike | None = None,
     cost: CostWeights | None = None,
+    envelope_excess: ArrayLike | None = None,
 ) -> CostTerms:
     """The cost of ``B`` roll-outs: reach trajectories ``(B, N, 6)`` at step ``dt``, the grasp outcome
-    (``fingers`` and ``max_table_force``, ``(B,)`` each, from the simulator), and for the control term the
-    DMP weights ``(B, 6, K)`` and basis features ``(N, K)`` (both or neither; no control term without)."""
+    (``fingers`` and ``max_table_force``, ``(B,)`` each, from the simulator), for the control term the
+    DMP weights ``(B, 6, K)`` and basis features ``(N, K)`` (both or neither; no control term without),
+    and for ``P_env`` the summed envelope excesses ``(B,)`` (``None``: no envelope term)."""
     c = cost or CostWeights()
     accel = c.accel * acceleration_steps(poses, dt)
     b, n = accel.shape
@@ -200,7 +231,12 @@ def rollout_cost(
             raise ValueError(
                 f"weights and features give a control term of shape {control.shape}, expected {(b, n)}"
             )
-    return CostTerms(fingers=phi, table=table, accel_steps=accel, control_steps=control)
+    envelope = None
+    if envelope_excess is not None:
+        envelope = envelope_penalty(envelope_excess, c)
+        if envelope.shape != (b,):
+            raise ValueError(f"envelope_excess must have shape ({b},), got {envelope.shape}")
+    return CostTerms(fingers=phi, table=table, accel_steps=accel, control_steps=control, envelope=envelope)
 
 
 def _check_poses(poses: ArrayLike) -> Array:

@@ -30,6 +30,7 @@ from avatar_station.learning import (
     sample_parameters,
     weight_std,
 )
+from avatar_station.safety import check_deployment
 from common import dmp
 from common.cost import ACCEL_WEIGHT, TABLE_FORCE_LIMIT, acceleration_steps
 from common.operator import scripted_demo, split_demo
@@ -104,7 +105,15 @@ def test_bounds_keep_a_goal_out_of_the_table(demo: Demo, evaluator: InProcessEva
     result = task.evaluate(decoded.times(), reach, np.arange(2, dtype=np.int64))
     assert result.metrics["max_table_force"][0] > TABLE_FORCE_LIMIT and not result.success[0]
     assert result.terminal_costs[0] >= 2.0  # the table penalty saturates above any Φ
-    assert result.success[1] and result.metrics["max_table_force"][1] <= TABLE_FORCE_LIMIT
+    # At the floor the hand grasps without pressing on the table, but the reach ends 0.02 mm below the
+    # envelope's clearance (the DMP does not quite converge): the envelope would refuse it, so it is no
+    # success, and its cost says why. Without the envelope as a constraint it was one.
+    assert result.metrics["max_table_force"][1] <= TABLE_FORCE_LIMIT and result.metrics["fingers"][1] == 5
+    assert not result.success[1] and result.metrics["deployable"][1] == 0.0
+    assert result.metrics["envelope_penalty"][1] == pytest.approx(0.5, abs=0.01)
+    assert not check_deployment(reach[1], decoded.dt, task.timing).ok
+    unjudged = GraspTask(task.evaluator, "box", task.timing, task.world, bounds=bounds, envelope=False)
+    assert unjudged.evaluate(decoded.times(), reach, np.arange(2, dtype=np.int64)).success[1]
 
 
 def test_goal_bounds_follow_the_uncertainty_and_the_object() -> None:
