@@ -46,14 +46,16 @@ class BeliefSettings:
     ``particles``: M (64–256; each hypothesis costs one roll-out when an attempt is explained).
     ``resample_below``: resample when ESS < this fraction of M (ALGORITHMS.md: ½).
     ``roughening``: K in the jitter rule above (Gordon's 0.2). ``jitter_floor``: f, the least jitter as
-    a fraction of the stated standard deviation, so a belief that collapsed onto one hypothesis keeps a
-    little spread (with 4 cm stated: 2 mm).
+    a fraction of the stated standard deviation, so a belief that collapsed onto one hypothesis keeps some
+    spread (with 4 cm stated: 4 mm). Measured after one failed attempt (36 box attempts at 3–7 cm, the
+    probe in ``avatar_station.experiments.belief_probe``): f = 0.05, 0.1, 0.2 gave the same error of the
+    mean, and the truth within two spreads in 81 %, 86 %, 92 % of them.
     """
 
     particles: int = 128
     resample_below: float = 0.5
     roughening: float = 0.2
-    jitter_floor: float = 0.05
+    jitter_floor: float = 0.1
 
     def __post_init__(self) -> None:
         if not isinstance(self.particles, int) or isinstance(self.particles, bool) or self.particles < 2:
@@ -206,19 +208,38 @@ class Belief:
         w = np.exp(logw - top)
         return Belief(self.particles, w / w.sum(), self.base, self.sigma)
 
-    def perception_log_likelihood(self, pose: ArrayLike, position_std: float, yaw_std: float) -> Array:
-        """``log N(y − x_i; 0, Σ)`` ``(M,)`` up to a constant, for a perceived 6-D pose ``y``; dimensions
-        with zero standard deviation are left out."""
+    def perception_log_likelihood(
+        self, pose: ArrayLike, position_std: float, yaw_std: float, offsets: ArrayLike | None = None
+    ) -> Array:
+        """``log N(y − x_i − o_i; 0, Σ)`` ``(M,)`` up to a constant, for a perceived 6-D pose ``y``, with an
+        expected perception error ``o_i`` ``(M, 3)`` per hypothesis (default none: an unbiased
+        perception); dimensions with zero standard deviation are left out."""
         y = _pose(pose, "perceived pose")[list(POSE_INDEX)]
         sigma = _sigma(position_std, yaw_std)
         d = self.particles - y[None, :]
+        if offsets is not None:
+            o = np.asarray(offsets, dtype=float)
+            if o.shape != self.particles.shape or not np.all(np.isfinite(o)):
+                raise ValueError(f"perception offsets must be finite with shape {self.particles.shape}")
+            d = d + o
         d[:, 2] = _wrap(d[:, 2])
         used = sigma > 0
         return -0.5 * np.sum((d[:, used] / sigma[used]) ** 2, axis=1)
 
-    def fused(self, pose: ArrayLike, position_std: float, yaw_std: float) -> Belief:
-        """The belief after a new perception ``pose`` with the driver's standard deviations."""
-        return self.reweighted(self.perception_log_likelihood(pose, position_std, yaw_std))
+    def fused(
+        self, pose: ArrayLike, position_std: float, yaw_std: float, offsets: ArrayLike | None = None
+    ) -> Belief:
+        """The belief after a new perception ``pose`` with the driver's standard deviations (and the
+        expected error ``offsets`` per hypothesis, see :meth:`perception_log_likelihood`)."""
+        return self.reweighted(self.perception_log_likelihood(pose, position_std, yaw_std, offsets))
+
+    def offsets_to(self, pose: ArrayLike) -> Array:
+        """``y − x_i`` ``(M, 3)`` for a perceived 6-D pose ``y`` (yaw wrapped): the error that perception
+        made if hypothesis ``i`` is the truth."""
+        y = _pose(pose, "perceived pose")[list(POSE_INDEX)]
+        d = y[None, :] - self.particles
+        d[:, 2] = _wrap(d[:, 2])
+        return d
 
     def moved(self, particles: ArrayLike) -> Belief:
         """The same weights on moved hypotheses ``(M, 3)`` (a predicted push: the motion model)."""

@@ -209,14 +209,24 @@ class SensorRecord:
 class EvidenceModel:
     """The likelihood's parameters (module docstring): ``onset_std`` σ_t (s), ``mismatch`` ε,
     ``hand_std`` σ_h (m; ``None`` leaves the hand term out), ``lift_std`` σ_l (m; ``None`` leaves the lift
-    term out), and ``push_noise``: the standard deviation of a hypothesis's move, as a fraction of its
-    predicted push, added to the simulated push."""
+    term out), ``push_noise``: the standard deviation of a hypothesis's move, as a fraction of its
+    predicted push, added to the simulated push, and ``gate``: a new perception farther than this many
+    standard deviations from every hypothesis's expectation resets the belief to that perception (the
+    object went where no hypothesis predicted: thrown by the attempt, or moved by someone).
+
+    Defaults, measured on the floating-hand box (the probe in ``avatar_station.experiments.belief_probe``,
+    36 failed attempts at 3–7 cm perception errors): σ_t = 50 ms did as well as 100 ms and better than 10
+    or 20 ms; the lift and hand terms did not reduce the error further (the onsets already rule out
+    hypotheses on which the attempt would have grasped), so they are off; any push noise made it worse
+    (the stand-in robot and the farm share one simulator, so this trusts the simulated push more than a
+    real robot's physics may deserve)."""
 
     onset_std: float = 0.05
     mismatch: float = 0.01
     hand_std: float | None = None
-    lift_std: float | None = 0.01
-    push_noise: float = 0.2
+    lift_std: float | None = None
+    push_noise: float = 0.0
+    gate: float = 4.0
 
     def __post_init__(self) -> None:
         for name in ("onset_std", "hand_std", "lift_std"):
@@ -227,6 +237,10 @@ class EvidenceModel:
                 raise ValueError(f"EvidenceModel.{name} must be a positive number, got {value!r}")
         if not (isinstance(self.mismatch, int | float) and 0.0 < self.mismatch <= 1.0):
             raise ValueError(f"EvidenceModel.mismatch must be in (0, 1], got {self.mismatch!r}")
+        if not (isinstance(self.gate, int | float) and math.isfinite(self.gate) and self.gate > 0):
+            raise ValueError(
+                f"EvidenceModel.gate must be a positive number of standard deviations, got {self.gate!r}"
+            )
         if not (
             isinstance(self.push_noise, int | float)
             and math.isfinite(self.push_noise)
@@ -306,6 +320,7 @@ class AttemptUpdate:
     predicted_push: float
     tipped: float
     perception: list[float] | None = None
+    reset: bool = False
 
     def to_plain(self) -> dict[str, Any]:
         """The story of the update as plain data (without the particles: :meth:`Belief.to_plain` has them)."""
@@ -320,6 +335,7 @@ class AttemptUpdate:
             "predicted_push": self.predicted_push,
             "tipped": self.tipped,
             "perception": self.perception,
+            "reset": self.reset,
         }
 
 
@@ -343,6 +359,8 @@ def update_after_attempt(
     perception: ArrayLike | None = None,
     position_std: float = 0.0,
     yaw_std: float = 0.0,
+    previous: ArrayLike | None = None,
+    correlation: float = 0.0,
     model: EvidenceModel | None = None,
     settings: BeliefSettings | None = None,
     step: float = TIMESTEP,
@@ -350,18 +368,36 @@ def update_after_attempt(
     """Weigh ``belief`` by the attempt's ``record`` against the farm's ``predicted`` roll-outs (one per
     hypothesis, :func:`predict_attempt`), move every hypothesis by its predicted push, fuse the new
     ``perception`` (a 6-D pose taken after the attempt, with the driver's standard deviations; ``None``:
-    contacts only), and resample if needed (module docstring)."""
+    contacts only), and resample if needed (module docstring).
+
+    ``correlation`` ρ ∈ [0, 1) is how much of the perception's error persists between looks (a
+    calibration offset rather than fresh noise), with ``previous`` the perception the belief was last
+    updated with: if hypothesis ``i`` is the truth, that look erred by ``e_i = y_prev − x_i``, so the new
+    one is expected ``ρ e_i`` off with standard deviation ``σ √(1 − ρ²)``. ρ = 0 (the default) treats the
+    looks as independent."""
     m = model or EvidenceModel()
     if len(predicted) != belief.size:
         raise ValueError(f"predicted has {len(predicted)} roll-outs for {belief.size} hypotheses")
+    if not (isinstance(correlation, int | float) and 0.0 <= correlation < 1.0):
+        raise ValueError(f"correlation must be in [0, 1), got {correlation!r}")
+    if correlation > 0 and previous is None:
+        raise ValueError("a correlated perception needs the previous perception (previous=...)")
+    offsets = None if correlation == 0 or previous is None else correlation * belief.offsets_to(previous)
+    shrink = math.sqrt(1.0 - correlation**2)
     before = belief.summary()
     weighed = belief.reweighted(log_likelihood(record, predicted, m, step))
     moved, push, tipped = pushed_particles(belief, predicted)
     if m.push_noise > 0:
         moved[:, :2] += rng.standard_normal((belief.size, 2)) * (m.push_noise * push)[:, None]
     now = weighed.moved(moved)
+    reset = False
     if perception is not None:
-        now = now.fused(perception, position_std, yaw_std)
+        ll = now.perception_log_likelihood(perception, position_std * shrink, yaw_std * shrink, offsets)
+        if float(np.max(ll)) < -0.5 * m.gate**2:  # no hypothesis explains where the object is seen now
+            reset = True
+            now = _seen_anew(weighed, perception, position_std, yaw_std, offsets, shrink, rng)
+        else:
+            now = now.reweighted(ll)
     final, resampled = now.maybe_resampled(rng, settings)
     return AttemptUpdate(
         belief=final,
@@ -375,7 +411,31 @@ def update_after_attempt(
         predicted_push=float(weighed.weights @ push),
         tipped=float(weighed.weights @ tipped),
         perception=None if perception is None else [float(v) for v in np.asarray(perception, dtype=float)],
+        reset=reset,
     )
+
+
+def _seen_anew(
+    weighed: Belief,
+    perception: ArrayLike,
+    position_std: float,
+    yaw_std: float,
+    offsets: Array | None,
+    shrink: float,
+    rng: np.random.Generator,
+) -> Belief:
+    """The belief reset to a perception no hypothesis explains: the object is where it is seen, less the
+    error that look is expected to make. With correlated looks that error is ``ρ e_i`` for a hypothesis
+    ``i`` drawn by the contact evidence's weight (what the contacts said the first look's error was), plus
+    the uncorrelated rest ``σ √(1 − ρ²)``; with independent looks it is a fresh ``N(0, σ²)``."""
+    m = weighed.size
+    y = np.asarray(perception, dtype=float)[[0, 1, 5]]
+    u = (rng.random() + np.arange(m)) / m
+    chosen = np.minimum(np.searchsorted(np.cumsum(weighed.weights), u, side="right"), m - 1)
+    expected = np.zeros((m, 3)) if offsets is None else offsets[chosen]
+    sigma = np.array([position_std, position_std, yaw_std]) * shrink
+    particles = y[None, :] - expected + rng.standard_normal((m, 3)) * sigma[None, :]
+    return Belief(particles, np.full(m, 1.0 / m), weighed.base, weighed.sigma).moved(particles)
 
 
 def _first(flags: BoolArray) -> NDArray[np.int64]:

@@ -214,3 +214,61 @@ def _take(result: GraspResult, n: int) -> GraspResult:
     from avatar_station.farm.base import merge_results, result_arrays
 
     return merge_results([{k: v[:n] for k, v in result_arrays(result).items()}])
+
+
+def _still(scene: Scene, belief: Belief, n: int = 30) -> GraspResult:
+    """Predicted roll-outs in which nothing touches the object and it stays where each hypothesis has it."""
+    data = np.zeros((belief.size, n, scene.model.nsensordata))
+    poses = belief.particle_poses()
+    data[:, :, scene.object_pos_adr : scene.object_pos_adr + 3] = poses[:, None, :3]
+    data[:, :, scene.object_quat_adr : scene.object_quat_adr + 4] = frames.euler_to_quat(poses[:, 3:])[
+        :, None
+    ]
+    return evaluate(scene, data, close_step=n // 2)
+
+
+def test_a_persistent_perception_error_is_not_new_evidence_and_an_unexplained_look_resets(
+    scene: Scene,
+) -> None:
+    """Nothing touched and nothing moved. Seen again where it was seen before: with independent looks
+    (ρ = 0) that halves the variance; with a persistent error (ρ = 0.9) it says almost nothing. Seen 40 cm
+    away, where no hypothesis can be: the belief starts again from that look."""
+    y1 = BOX + np.array([0.05, 0.0, 0.0, 0.0, 0.0, 0.0])
+    belief = Belief.from_perception(y1, 0.04, 0.0, np.random.default_rng(3), BeliefSettings(particles=4000))
+    predicted = _still(scene, belief)
+    record = SensorRecord.from_result(predicted, 0)
+    assert not record.touched.any() and np.all(log_likelihood(record, predicted) == 0.0)
+
+    def again(seen: np.ndarray, rho: float) -> tuple[Belief, bool]:
+        u = update_after_attempt(
+            belief,
+            record,
+            predicted,
+            np.random.default_rng(4),
+            perception=seen,
+            position_std=0.04,
+            previous=y1,
+            correlation=rho,
+        )
+        return u.belief, u.reset
+
+    independent, reset = again(y1, 0.0)
+    assert not reset and independent.std[:2] == pytest.approx([0.04 / math.sqrt(2)] * 2, rel=0.06)
+    persistent, reset = again(y1, 0.9)
+    assert not reset and persistent.std[:2] == pytest.approx(belief.std[:2], rel=0.06)
+    assert persistent.mean[:2] == pytest.approx(y1[:2], abs=0.005)
+    far = y1 + np.array([0.0, 0.40, 0.0, 0.0, 0.0, 0.0])
+    moved, reset = again(far, 0.0)
+    assert reset and moved.mean[:2] == pytest.approx(far[:2], abs=0.005)
+    assert moved.std[:2] == pytest.approx([0.04, 0.04], rel=0.06)
+    moved, reset = again(far, 0.9)  # the look errs as the last one did, by ρ (y₁ − x): about 0.9 · 0
+    assert reset and moved.mean[:2] == pytest.approx(far[:2] - 0.9 * (y1[:2] - belief.mean[:2]), abs=0.005)
+    assert moved.std[:2] == pytest.approx([math.hypot(0.9 * 0.04, 0.04 * math.sqrt(1 - 0.81))] * 2, rel=0.06)
+    with pytest.raises(ValueError, match="needs the previous perception"):
+        update_after_attempt(
+            belief, record, predicted, np.random.default_rng(0), perception=y1, correlation=0.5
+        )
+    with pytest.raises(ValueError, match=r"correlation must be in \[0, 1\)"):
+        update_after_attempt(
+            belief, record, predicted, np.random.default_rng(0), previous=y1, correlation=1.0
+        )
