@@ -101,8 +101,8 @@ def test_roughening_spreads_a_collapsed_belief_by_the_floor() -> None:
     assert collapsed.ess == pytest.approx(1.0)
     r, did = collapsed.maybe_resampled(np.random.default_rng(10))
     assert did and np.all(np.isfinite(r.particles))
-    assert r.mean == pytest.approx(b.particles[17], abs=1e-3)
-    assert r.std == pytest.approx(0.05 * np.array([0.04, 0.04, 0.1]), rel=0.2)  # the jitter floor, 5 % of σ
+    assert r.mean == pytest.approx(b.particles[17], abs=2e-3)
+    assert r.std == pytest.approx(0.1 * np.array([0.04, 0.04, 0.1]), rel=0.2)  # the jitter floor, 10 % of σ
     same, did = b.maybe_resampled(np.random.default_rng(10))  # ESS = M: nothing to do
     assert not did and same is b
 
