@@ -226,7 +226,9 @@ def test_a_real_rollouts_onsets_are_where_its_contact_sensors_first_fire(
             fired = np.flatnonzero(contacts[b, :, f])
             assert r.contact_onset[b, f] == (fired[0] if fired.size else -1)
         first = min(k for k in r.contact_onset[b] if k >= 0)
-        assert np.array_equal(r.contact_hand[b], sensordata[b, first, scene.hand_pos_adr : scene.hand_pos_adr + 3])
+        assert np.array_equal(
+            r.contact_hand[b], sensordata[b, first, scene.hand_pos_adr : scene.hand_pos_adr + 3]
+        )
     assert r.contact_onset[1, 0] < episode.close_step < r.contact_onset[1, 1:].min()  # thumb first
     assert np.all(r.contact_onset[0] >= episode.close_step)  # at the demonstrated pose: only when closing
     assert np.allclose(np.linalg.norm(r.object_end_quat, axis=1), 1.0)
