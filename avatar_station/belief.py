@@ -11,7 +11,8 @@ Notation (ALGORITHMS.md, "Belief over the object pose"; DESIGN §9)::
                            N(0, s_d²), s_d = max(K · range_d · M^(−1/3), f · σ_d)   (Gordon et al. 1993)
 
 A dimension whose stated standard deviation is 0 (a yaw the driver is sure of) is fixed: its particles all
-equal the perception, it is never jittered and a perception's likelihood ignores it.
+equal the perception, a perception's likelihood ignores it, and it is not jittered while the hypotheses
+agree on it (the jitter floor is a fraction of σ; only a spread the motion model made is roughened).
 
 The rest of the object's pose (its height, roll and pitch: it stands upright on the table) is the
 ``base`` pose the belief was made from; :meth:`Belief.poses` returns full 6-D poses for the simulator.
@@ -257,7 +258,6 @@ class Belief:
         chosen = self.particles[self._indices(u)]
         spread = np.ptp(self._deviations(self.mean)[self._indices(u)], axis=0)  # yaw: about the mean
         jitter = np.maximum(s.roughening * spread * m ** (-1.0 / 3.0), s.jitter_floor * self.sigma)
-        jitter = np.where(self.sigma > 0, jitter, 0.0)
         p = chosen + rng.standard_normal(chosen.shape) * jitter[None, :]
         p[:, 2] = _wrap(p[:, 2])
         return Belief(p, np.full(m, 1.0 / m), self.base, self.sigma)
