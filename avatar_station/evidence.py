@@ -15,18 +15,25 @@ record matches the measured one (:func:`log_likelihood`)::
     ℓ_lift = −½ ((l − l̂_i) / σ_l)²                              (l: the object's measured lift)
 
 The Gaussians are unnormalised (1 at a perfect match), so ``ε`` is the weight of a touched/untouched
-disagreement relative to a perfect onset match. The lift term is what separates "it would have grasped
-here" from "it failed": the attempt did fail, and a hypothesis on which the same trajectory lifts the object
-is contradicted by the measured lift however well its contacts match.
+disagreement relative to a perfect onset match. The lift and hand terms are optional (off by default:
+measured, they did not improve on the onsets, :class:`EvidenceModel`).
 
-**An attempt that pushed the object** (a failed grasp usually does: the fingers land on the object and
-slide it 1–8 cm; :func:`update_after_attempt`): the contact evidence is weighed on the pose *before* the
-attempt (where the contacts happened), then every hypothesis is moved to where the simulation of that
-hypothesis left the object (the farm's physics as the motion model of a particle filter), widened by a
-fraction of its predicted push (the simulation's push is not the world's), and only then is the new
-perception, taken *after* the attempt, fused in. Finally the belief is resampled if its effective sample
-size fell below half. Everything but :func:`predict_attempt` is pure (arrays in, arrays out; randomness
-through a passed-in generator).
+**An attempt that pushed the object** (a failed grasp usually does: on the floating-hand box the fingers
+landed on it and slid it 0.4–8 cm, tipped it over in 19 of 36 attempts and threw it 55 cm in 4 of them;
+:func:`update_after_attempt`). Chosen: the contact evidence is weighed on the pose *before* the attempt
+(where the contacts happened); then every hypothesis is moved to where the simulation of that hypothesis
+left the object (the farm's physics as the motion model of a particle filter; optionally widened by a
+fraction of its push); only then is the new perception, taken *after* the attempt, fused in. A perception
+error that persists between looks (a calibration offset, stated by the driver as a correlation ρ) is not
+counted twice: under hypothesis ``i`` the last look erred by ``e_i``, so the new one is expected ``ρ e_i``
+off. A new perception that no hypothesis explains (beyond a gate of 4 standard deviations: the object went
+where no simulation of the attempt put it) resets the belief to that look, less the error the contacts
+said the last look made. Finally the belief is resampled if its effective sample size fell below half.
+Everything but :func:`predict_attempt` is pure (arrays in, arrays out; randomness through a passed-in
+generator).
+
+What the belief cannot say: the pose is (x, y, yaw) of an upright object; a tipped object's roll and pitch
+are not represented (``AttemptUpdate.tipped`` reports the weight of hypotheses that predict it).
 """
 
 from __future__ import annotations
