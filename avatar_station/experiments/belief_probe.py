@@ -182,7 +182,8 @@ def run_case(
     name = resolve_object(target)
     demo = demo or demonstration(name)
     started = time.perf_counter()
-    rng = np.random.default_rng([seed, round(error * 1000), round(direction)])
+    key = [seed, round(error * 1000), round(direction)]  # every case draws its own numbers
+    rng = np.random.default_rng(key)
     a = math.radians(direction)
     bias = error * np.array([math.cos(a), math.sin(a)])
     row: dict[str, Any] = {
@@ -197,7 +198,7 @@ def run_case(
         bias,
         reperception=s.reperception,
         noise=s.position_std,
-        rng=np.random.default_rng([seed, 7]),
+        rng=np.random.default_rng([*key, 7]),
     )
     with robot:
         y1 = robot.perceive()
@@ -235,10 +236,10 @@ def run_case(
             settings=s.belief,
         )
         contacts_only = update_after_attempt(
-            prior, record, predicted, np.random.default_rng([seed, 11]), model=s.evidence, settings=s.belief
+            prior, record, predicted, np.random.default_rng([*key, 11]), model=s.evidence, settings=s.belief
         )
         reperceived = Belief.from_perception(
-            y2, s.position_std, 0.0, np.random.default_rng([seed, 13]), s.belief
+            y2, s.position_std, 0.0, np.random.default_rng([*key, 13]), s.belief
         )
         row.update(
             status="evidence",
