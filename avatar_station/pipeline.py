@@ -273,8 +273,9 @@ class Pipeline:
         self.robot.begin_job(job.target, request.object_pose)
         if rec.summary.perceived_pose is not None:
             return rec
-        perceived = self.robot.perceive(job.target)
-        true = self.robot.true_pose(job.target)
+        perceived = self.robot.perceive(job.target).pose
+        true_pose = getattr(self.robot, "true_pose", None)  # an oracle: the no-oracle work removes it
+        true = true_pose(job.target) if callable(true_pose) else None
         hand = self.robot.hand_pose()
         start, goal = received.retarget(request.object_pose, perceived, start=hand)
         decoded = replace(received, start=start, goal=goal)

@@ -33,24 +33,53 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from avatar_station.config import WorldSettings
+from avatar_station.evidence import SensorRecord
 from common.scene import DEFAULT_HAND_POSE, OBJECTS, resolve_object
 from common.sim import GraspResult, GraspSimulator, GraspTiming
 
 Array = NDArray[np.float64]
 
 
+@dataclass(frozen=True, eq=False)
+class Perception:
+    """What the vision system reports about one object: its pose ``(6,)`` and the spread the driver states
+    for it (standard deviations of the horizontal position, metres per axis, and of the yaw, radians), and
+    ``correlation`` in [0, 1): how much of the error persists from one look to the next (a calibration
+    offset). The avatar's belief starts from exactly this (``avatar_station.belief``)."""
+
+    pose: Array
+    position_std: float
+    yaw_std: float = 0.0
+    correlation: float = 0.0
+
+    def __post_init__(self) -> None:
+        pose = np.array(self.pose, dtype=float)
+        if pose.shape != (6,) or not np.all(np.isfinite(pose)):
+            raise ValueError(f"a perceived pose must be 6 finite numbers, got {self.pose!r}")
+        for name in ("position_std", "yaw_std"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"perception {name} must be a non-negative finite number, got {value!r}")
+        if not (isinstance(self.correlation, int | float) and 0.0 <= self.correlation < 1.0):
+            raise ValueError(f"perception correlation must be in [0, 1), got {self.correlation!r}")
+        pose.flags.writeable = False
+        object.__setattr__(self, "pose", pose)
+
+
 @dataclass(frozen=True)
 class Deployment:
-    """What the robot did with a trajectory."""
+    """What the robot did with a trajectory: the outcome as the robot can observe it, and the sensor
+    record of the execution (``None`` from a driver that records nothing) that evidence is drawn from."""
 
     success: bool
     fingers: int
     lift: float
     max_table_force: float
     detail: dict[str, object]
+    record: SensorRecord | None = None
 
     @classmethod
-    def from_result(cls, result: GraspResult) -> Deployment:
+    def from_result(cls, result: GraspResult, record: SensorRecord | None = None) -> Deployment:
         row = result.row(0)
         return cls(
             success=bool(row["success"]),
@@ -58,6 +87,7 @@ class Deployment:
             lift=float(row["lift"]),  # type: ignore[arg-type]
             max_table_force=float(row["max_table_force"]),  # type: ignore[arg-type]
             detail=row,
+            record=record,
         )
 
 
@@ -77,8 +107,8 @@ class RobotInterface(Protocol):
         """The running job is over, whatever its outcome (a simulated world resets here)."""
         ...
 
-    def perceive(self, target: str) -> Array:
-        """The object's pose as the vision system reports it now."""
+    def perceive(self, target: str) -> Perception:
+        """The object's pose as the vision system reports it now, with its stated uncertainty."""
         ...
 
     def world_state(self) -> dict[str, Array]:
@@ -86,11 +116,8 @@ class RobotInterface(Protocol):
         ...
 
     def execute(self, reach: Array, dt: float, timing: GraspTiming, target: str) -> Deployment:
-        """Run a checked reach trajectory ``(N, 6)`` and the grasp; report what happened."""
-        ...
-
-    def true_pose(self, target: str) -> Array | None:
-        """The object's true pose if this interface knows it (a simulation), else ``None``."""
+        """Run a checked reach trajectory ``(N, 6)`` and the grasp; report what happened and the sensor
+        record of it."""
         ...
 
     def close(self) -> None: ...
@@ -134,27 +161,28 @@ class SimulatedRobot:
         with self._lock:
             return self._true[resolve_object(target)].copy()
 
-    def perceive(self, target: str) -> Array:
+    def perceive(self, target: str) -> Perception:
         pose = self.true_pose(target)
         pose[:2] += self._error
         if self.settings.perception_noise > 0:
             with self._lock:
                 pose[:2] += self._noise_rng.normal(0.0, self.settings.perception_noise, 2)
-        return pose
+        return Perception(pose=pose, position_std=self.settings.uncertainty)
 
     def world_state(self) -> dict[str, Array]:
-        return {name: self.perceive(name) for name in OBJECTS}
+        return {name: np.array(self.perceive(name).pose) for name in OBJECTS}
 
     # ------------------------------------------------------------------ acting
     def execute(self, reach: Array, dt: float, timing: GraspTiming, target: str) -> Deployment:
         return self.dry_run(reach, dt, timing, target)
 
     def dry_run(self, reach: Array, dt: float, timing: GraspTiming, target: str) -> Deployment:
-        """What executing ``reach`` would do in the true world (the simulation can tell)."""
+        """What executing ``reach`` would do in the true world (the simulation can tell), with the sensor
+        record the robot would report."""
         name = resolve_object(target)
         sim = self._simulator(name)
         result = sim.run(np.asarray(reach, dtype=float)[None], dt, timing, self.true_pose(name)[None])
-        return Deployment.from_result(result)
+        return Deployment.from_result(result, SensorRecord.from_result(result))
 
     def _simulator(self, name: str) -> GraspSimulator:
         with self._lock:
