@@ -166,7 +166,11 @@ def fuzz_variant(
         # A job's first picture is drawn in a child process (MuJoCo import, a roll-out, the frames): seconds
         # on an idle machine, more on a loaded one; every other route answers at once.
         timeout = RENDER_TIMEOUT if op.label.endswith("/render") else 10
-        response = case.call(base_url=api.url, session=api.session, timeout=timeout)
+        try:
+            response = case.call(base_url=api.url, session=api.session, timeout=timeout)
+        except requests.RequestException as exc:  # no answer at all: as much a failure as a 5xx
+            api.server_errors.append(f"{op.label} [{label}]: {exc!r}: {case.as_curl_command()}")
+            return
         sent += 1
         api.statuses[response.status_code] += 1
         api.by_operation[f"{op.label} [{label}]"][response.status_code] += 1
@@ -174,9 +178,13 @@ def fuzz_variant(
         note(f"{op.label} [{label}]: {response.status_code} {body}")
         if response.status_code == 503 and op.label.endswith("/render") and "cannot render here" in body:
             return  # the documented answer of a host without offscreen GL, not a server error
+        # Recorded, not raised: a raise makes hypothesis replay the case, and schemathesis' strategies do not
+        # replay exactly, so the failure would surface as a FlakyStrategyDefinition instead of itself. The
+        # test asserts on the record (every failing request, with its curl command) after the fuzz.
         if response.status_code >= 500:
-            api.server_errors.append(f"{op.label} [{label}]: {case.as_curl_command()}")
-        assert response.status_code < 500, (op.label, label, body)
+            api.server_errors.append(
+                f"{op.label} [{label}]: {response.status_code} {body}: {case.as_curl_command()}"
+            )
 
     try:
         run()
