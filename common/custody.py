@@ -9,8 +9,10 @@ tested with a fake one:
   one-way delay, so the same code serves ``lan`` and ``moon``.
 - :class:`Outbox`: the messages awaiting an acknowledgement, each with its own backoff.
 - :class:`Liveness`: whether the other site is reachable, from heartbeats that travel the link.
-- :class:`LatestBySeq`: keep the highest sequence number per key, so loss, duplication and reordering of
-  whole-snapshot statuses cost only freshness.
+
+"Keep the highest status sequence number" is not here: the input station applies it where the status is
+stored, in one SQL condition (``input_station.store.InputStore.offer_status``), so that a crash between
+deciding and storing cannot break it.
 """
 
 from __future__ import annotations
@@ -148,28 +150,3 @@ class Liveness:
             "last_seq": self.last_seq,
             "expected_delay_s": self.expected_delay,
         }
-
-
-@dataclass
-class LatestBySeq(Generic[T]):
-    """The freshest snapshot per key: :meth:`offer` keeps a value only if its ``seq`` is higher."""
-
-    _items: dict[str, tuple[int, T]] = field(default_factory=dict)
-
-    def offer(self, key: str, seq: int, value: T) -> bool:
-        held = self._items.get(key)
-        if held is not None and held[0] >= seq:
-            return False
-        self._items[key] = (seq, value)
-        return True
-
-    def get(self, key: str) -> T | None:
-        held = self._items.get(key)
-        return None if held is None else held[1]
-
-    def seq(self, key: str) -> int | None:
-        held = self._items.get(key)
-        return None if held is None else held[0]
-
-    def items(self) -> list[tuple[str, int, T]]:
-        return [(k, s, v) for k, (s, v) in self._items.items()]

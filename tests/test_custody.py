@@ -6,7 +6,6 @@ import pytest
 
 from common.custody import (
     Backoff,
-    LatestBySeq,
     Liveness,
     Outbox,
     first_retry_after,
@@ -57,13 +56,3 @@ def test_liveness_from_heartbeats() -> None:
     assert not live.reachable(10.0 + live.timeout + 0.01)
     assert live.peer_clock_offset == pytest.approx(-1.3)
     assert live.as_dict(11.0)["reachable"] is True
-
-
-def test_latest_by_seq_ignores_stale_and_duplicate_snapshots() -> None:
-    latest: LatestBySeq[str] = LatestBySeq()
-    assert latest.offer("j", 2, "planning")
-    assert not latest.offer("j", 1, "received")  # reordered, older
-    assert not latest.offer("j", 2, "planning")  # duplicate
-    assert latest.offer("j", 5, "learning")
-    assert latest.get("j") == "learning" and latest.seq("j") == 5
-    assert latest.get("k") is None
