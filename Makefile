@@ -7,12 +7,13 @@ STAMP  := $(VENV)/.installed
 
 .PHONY: install demo grasp-demo test slow bench experiments experiments-full lint clean
 
-$(STAMP): pyproject.toml $(wildcard scripts/*.sh)
+$(STAMP): pyproject.toml input_station/console/package-lock.json $(wildcard scripts/*.sh)
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[test,ray,experiments]'
 	@bash scripts/ensure-render-libs.sh
 	@bash scripts/ensure-chromium.sh
+	@bash scripts/ensure-three.sh
 	@bash scripts/ensure-iproute2.sh
 	@bash scripts/ensure-test-tools.sh
 	@touch $(STAMP)

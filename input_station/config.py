@@ -48,7 +48,11 @@ class DeviceSettings(BaseModel):
     ``stiffness`` (N/m), ``damping`` (N·s/m) and ``max_force`` (N) shape the contact force; recordings
     from the stream are resampled at ``record_rate`` Hz and dropped past ``max_record_s``;
     ``switch_interval`` (s) caps the interpreter's thread switch interval so the rendering thread gets the
-    GIL quickly (``sys.setswitchinterval``, process-wide).
+    GIL quickly (``sys.setswitchinterval``, process-wide). ``process`` runs the haptic loop in a process
+    of its own (:mod:`input_station.haptic_process`: it then shares no interpreter lock with the station's
+    API, console and recorder). ``stream_rate`` (Hz) is the rate of the station's own device, the operator
+    console: it streams the operator's pose at this rate, as a hardware driver does, whatever the
+    browser's frame rate.
     """
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
@@ -60,6 +64,8 @@ class DeviceSettings(BaseModel):
     record_rate: Annotated[float, Field(ge=10.0, le=1000.0)] = 100.0
     max_record_s: Annotated[float, Field(gt=0.0, le=3600.0)] = 300.0
     switch_interval: Annotated[float, Field(ge=0.0, le=0.005)] = 0.0005
+    process: bool = True
+    stream_rate: Annotated[float, Field(ge=10.0, le=1000.0)] = 1000.0
 
 
 class InputConfig(BaseModel):

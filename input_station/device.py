@@ -27,11 +27,14 @@ contract's msgpack messages (:mod:`common.messages`).
      40    24    normal 3 × f64, unit contact normal (out of the surface), zeros when free
      64     8    depth  f64, how far the device is inside the surface (m)
      72    24    proxy  3 × f64, the god-object's tool point (where the virtual hand is)
-     96     8    latency f64, seconds from the pose's arrival at the station to this answer's send
-    104    20    reserved (zeros)
+     96     8    latency f64, seconds from the pose's arrival at the haptic loop to this answer's send
+    104     1    fingers u8, bit i: finger ``common.scene.FINGERS[i]`` touches an object while the hand closes
+    105    19    reserved (zeros)
 
-The station processes the *latest* pose: when poses arrive faster than it renders, older ones are skipped
-(their seq gets no answer). A device renders the newest force it has.
+(``fingers`` took the first of what were 20 reserved zero bytes: an older answer reads as no finger.)
+
+The station's haptic loop processes the *latest* pose: when poses arrive faster than it renders, older
+ones are skipped (their seq gets no answer). A device renders the newest force it has.
 
 ``mmt/input/device/record`` — a Zenoh query (``session.get``) whose payload is a msgpack map, answered by
 one reply, also a msgpack map (:class:`RecordCommand`, :class:`RecordReply`):
@@ -44,6 +47,12 @@ one reply, also a msgpack map (:class:`RecordCommand`, :class:`RecordReply`):
 - ``{"action": "cancel"}`` drops the recording; ``{"action": "status"}`` only reports.
 
 The reply is ``{"ok", "recording", "samples", "duration_s", "object", "job_id", "error"}``.
+
+Two more keys are the station's own, between its processes (the haptic loop may run in a process of its
+own, :mod:`input_station.haptic_process`): ``mmt/input/device/scene`` (station → loop, msgpack
+``{"seq", "stamp", "objects": {name: [6 floats]}}``: where the haptic scene's objects are) and
+``mmt/input/device/loop`` (loop → station, msgpack, once a second: the loop's own counters and the
+breakdown of its latency).
 
 The replay driver plays a demonstration file (CSV or NPZ, :mod:`input_station.demos`) or the scripted
 operator through the stream in real time, optionally recording it into a job::
@@ -82,10 +91,12 @@ Array = NDArray[np.float64]
 POSE_KEY: Final = keys.DEVICE_POSE
 FORCE_KEY: Final = keys.FORCE_FEEDBACK
 RECORD_KEY: Final = keys.local("input", "device", "record")
+SCENE_KEY: Final = keys.local("input", "device", "scene")
+LOOP_KEY: Final = keys.local("input", "device", "loop")
 VERSION: Final = 1
 
 _POSE = struct.Struct("<2sBBId6dd")
-_FORCE = struct.Struct("<2sBBId3d3dd3dd20x")
+_FORCE = struct.Struct("<2sBBId3d3dd3ddB19x")
 POSE_SIZE: Final = _POSE.size
 FORCE_SIZE: Final = _FORCE.size
 FLAG_CONTACT: Final = 1
@@ -143,6 +154,8 @@ class ForceFeedback:
     proxy: Array
     latency: float
     flags: int = 0
+    fingers: int = 0
+    """Bit ``i`` set: finger ``common.scene.FINGERS[i]`` touches an object while the hand closes."""
 
     @property
     def contact(self) -> bool:
@@ -158,7 +171,15 @@ class ForceFeedback:
 
     def encode(self) -> bytes:
         return encode_force(
-            self.seq, self.stamp, self.force, self.normal, self.depth, self.proxy, self.latency, self.flags
+            self.seq,
+            self.stamp,
+            self.force,
+            self.normal,
+            self.depth,
+            self.proxy,
+            self.latency,
+            self.flags,
+            self.fingers,
         )
 
 
@@ -171,11 +192,22 @@ def encode_force(
     proxy: ArrayLike,
     latency: float,
     flags: int = 0,
+    fingers: int = 0,
 ) -> bytes:
     """The 124-byte force answer."""
     f, n, p = (np.asarray(v, dtype=float) for v in (force, normal, proxy))
     return _FORCE.pack(
-        b"MF", VERSION, flags & 0xFF, seq & 0xFFFFFFFF, stamp, *f[:3], *n[:3], depth, *p[:3], latency
+        b"MF",
+        VERSION,
+        flags & 0xFF,
+        seq & 0xFFFFFFFF,
+        stamp,
+        *f[:3],
+        *n[:3],
+        depth,
+        *p[:3],
+        latency,
+        fingers & 0xFF,
     )
 
 
@@ -187,6 +219,7 @@ def decode_force(data: bytes) -> ForceFeedback:
         raise DeviceProtocolError(
             f"not a version-{VERSION} force answer (magic {magic!r}, version {version})"
         )
+    fingers = int(rest.pop())
     v = np.array(rest, dtype=float)
     return ForceFeedback(
         seq=seq,
@@ -197,6 +230,7 @@ def decode_force(data: bytes) -> ForceFeedback:
         proxy=v[7:10],
         latency=float(v[10]),
         flags=flags,
+        fingers=fingers,
     )
 
 
@@ -358,9 +392,10 @@ class DeviceClient:
         self._pub.put(encode_pose(self.seq, now if stamp is None else stamp, pose, grip))
         return self.seq
 
-    def wait_ready(self, pose: ArrayLike, grip: float = 0.0, timeout: float = 15.0) -> None:
+    def wait_ready(self, pose: ArrayLike, grip: float = 0.0, timeout: float = 60.0) -> None:
         """Send ``pose`` every 20 ms until the station answers (its subscriber and publisher are both
-        known then); :class:`TimeoutError` if it never does."""
+        known then, and its haptic loop, which may be a process still starting, runs); :class:`TimeoutError`
+        if it never does."""
         if not wait_matching(self._pub, timeout):
             raise TimeoutError("no input station subscribes to the device pose key")
         deadline = time.monotonic() + timeout

@@ -45,6 +45,7 @@ operator demonstrates against does not jump under the hand; the new poses are ap
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
 import math
 import sys
@@ -211,6 +212,9 @@ class HapticResult:
     contact: bool
     grasp_fingers: tuple[str, ...]
     queries: int
+    touching: int = 0
+    """Bit ``i``: finger ``FINGERS[i]`` touches something (bit 5: another part of the hand), within the
+    collision margin of the last query: what a display colours."""
 
 
 STREAM_GAP = 1.0  # s between two poses' stamps after which the stream counts as new
@@ -268,6 +272,8 @@ class HapticRenderer:
         self._in_contact = False
         self._prev_depth = 0.0
         self._prev_stamp: float | None = None
+        self._touching = 0
+        self._part_bit = np.where(self.finger_of >= 0, 1 << np.maximum(self.finger_of, 0), 1 << 5)
 
     # ------------------------------------------------------------------ world
     def set_objects(self, poses: Mapping[str, ArrayLike]) -> None:
@@ -307,6 +313,7 @@ class HapticRenderer:
         mujoco.mj_collision(m, d)
         n = d.ncon
         if n == 0:
+            self._touching = 0
             return np.zeros((0, 3)), np.zeros(0), 0.0, set()
         con = d.contact
         geoms = np.array(con.geom[:n])
@@ -314,6 +321,7 @@ class HapticRenderer:
         normal = np.array(con.frame[:n, :3])
         hand_second = self.is_hand[geoms[:, 1]]
         hand_geom = np.where(hand_second, geoms[:, 1], geoms[:, 0])
+        self._touching = int(np.bitwise_or.reduce(self._part_bit[hand_geom]))
         world_geom = np.where(hand_second, geoms[:, 0], geoms[:, 1])
         a = normal * np.where(hand_second, 1.0, -1.0)[:, None]
         fingers: set[int] = set()
@@ -381,6 +389,7 @@ class HapticRenderer:
             contact=contact,
             grasp_fingers=tuple(FINGERS[i] for i in sorted(fingers)),
             queries=queries,
+            touching=self._touching,
         )
 
     # ------------------------------------------------------------------ display
@@ -500,6 +509,62 @@ class LatencyLog:
         }
 
 
+PARTS = ("wait", "render", "publish")
+
+
+class Breakdown:
+    """Where each answered pose's latency went, for the last ``capacity`` poses: ``wait`` (from the pose's
+    arrival in the Zenoh callback until the loop thread has it: the hand-over and the GIL), ``render``
+    (the god-object step, and whatever preempted it), ``publish`` (encoding and handing the answer to
+    Zenoh), and whether a garbage collection ran meanwhile (:func:`gc.callbacks`).
+
+    :meth:`summary` says what the slowest 1 % of poses (above the p99) spent in each part, beside the
+    median pose, so the tail's source can be read off instead of guessed."""
+
+    def __init__(self, capacity: int = 20_000) -> None:
+        self._rows = np.zeros((capacity, 5))  # total, wait, render, publish, gc
+        self._n = 0
+        self._lock = threading.Lock()
+        self.gc_runs = 0
+        self.gc_time = 0.0
+        self._gc_started = 0.0
+
+    def on_gc(self, phase: str, info: dict[str, Any]) -> None:
+        """A :data:`gc.callbacks` hook (runs in whichever thread collects)."""
+        if phase == "start":
+            self._gc_started = time.perf_counter()
+        else:
+            self.gc_runs += 1
+            self.gc_time += time.perf_counter() - self._gc_started
+
+    def add(self, wait: float, render: float, publish: float, gc_ran: bool) -> None:
+        with self._lock:
+            self._rows[self._n % self._rows.shape[0]] = (
+                wait + render + publish,
+                wait,
+                render,
+                publish,
+                float(gc_ran),
+            )
+            self._n += 1
+
+    def summary(self) -> dict[str, Any]:
+        with self._lock:
+            rows = self._rows[: min(self._n, self._rows.shape[0])].copy()
+        out: dict[str, Any] = {"count": self._n, "gc_runs": self.gc_runs, "gc_ms": self.gc_time * 1e3}
+        if rows.shape[0] < 2:
+            return out
+        p99 = float(np.percentile(rows[:, 0], 99))
+        tail = rows[rows[:, 0] >= p99]
+        for name, i in zip(PARTS, (1, 2, 3), strict=True):
+            out[f"{name}_p50_ms"] = float(np.median(rows[:, i]) * 1e3)
+            out[f"{name}_tail_ms"] = float(tail[:, i].mean() * 1e3)
+        out["tail_poses"] = int(tail.shape[0])
+        out["tail_with_gc"] = int(tail[:, 4].sum())
+        out["poses_with_gc"] = int(rows[:, 4].sum())
+        return out
+
+
 # ---------------------------------------------------------------------------------------------- service
 @dataclass
 class DeviceState:
@@ -512,6 +577,7 @@ class DeviceState:
     depth: float = 0.0
     contact: bool = False
     grasp_fingers: tuple[str, ...] = ()
+    touching: int = 0
     seq: int = 0
     at: float | None = None
 
@@ -538,6 +604,7 @@ class HapticService:
         self.renderer = HapticRenderer(HapticParams.from_settings(settings))
         self.slot: LatestSlot[tuple[bytes, float]] = LatestSlot()
         self.latency = LatencyLog()
+        self.breakdown = Breakdown()
         self.state = DeviceState()
         self.counters = {"poses": 0, "answered": 0, "bad": 0, "world_updates": 0}
         self.world_seq: int | None = None
@@ -566,6 +633,7 @@ class HapticService:
             slot.put((sample.payload.to_bytes(), time.perf_counter()))
 
         self._sub = session.declare_subscriber(POSE_KEY, on_pose)
+        gc.callbacks.append(self.breakdown.on_gc)
         self._thread = threading.Thread(target=self._run, name="haptics", daemon=True)
         self._thread.start()
         log.info("haptic loop up on %s → %s", POSE_KEY, FORCE_KEY)
@@ -574,6 +642,8 @@ class HapticService:
     def close(self) -> None:
         self._stop.set()
         self.slot.close()
+        with contextlib.suppress(ValueError):
+            gc.callbacks.remove(self.breakdown.on_gc)
         for item in (self._sub, self._pub):
             if item is not None:
                 with contextlib.suppress(Exception):  # best effort
@@ -593,13 +663,16 @@ class HapticService:
                 time.sleep(0.1)
 
     def _loop(self) -> None:
-        renderer, slot, recorder = self.renderer, self.slot, self.recorder
+        renderer, slot, recorder, breakdown = self.renderer, self.slot, self.recorder, self.breakdown
+        clock = time.perf_counter
         while not self._stop.is_set():
             item = slot.get(timeout=0.1)
             self.sync_world()
             if item is None:
                 continue
             payload, arrived = item
+            taken = clock()
+            gc_before = breakdown.gc_runs
             try:
                 pose = decode_pose(payload)
             except DeviceProtocolError as exc:
@@ -610,6 +683,7 @@ class HapticService:
                 renderer.reset()  # a new stream (the device reconnected): start from where it is
             self._last_stamp = pose.stamp
             result = renderer.step(pose.pose, pose.grip, pose.stamp)
+            rendered = clock()
             recording = recorder is not None and recorder.recording
             flags = (
                 (FLAG_CONTACT if result.contact else 0)
@@ -623,13 +697,16 @@ class HapticService:
                 result.normal,
                 result.depth,
                 result.proxy[:3],
-                time.perf_counter() - arrived,
+                clock() - arrived,
                 flags,
+                result.touching,
             )
             pub = self._pub
             if pub is not None:
                 pub.put(data)
-            self.latency.add(time.perf_counter() - arrived)
+            sent = clock()
+            self.latency.add(sent - arrived)
+            breakdown.add(taken - arrived, rendered - taken, sent - rendered, breakdown.gc_runs != gc_before)
             if recorder is not None:
                 recorder.offer(pose.seq, pose.stamp, result.proxy, pose.grip)
             with self._lock:
@@ -638,6 +715,7 @@ class HapticService:
                 s = self.state
                 s.device, s.proxy, s.grip, s.force = pose.pose, result.proxy, pose.grip, result.force
                 s.depth, s.contact, s.grasp_fingers = result.depth, result.contact, result.grasp_fingers
+                s.touching = result.touching
                 s.seq, s.at = pose.seq, self.clock()
 
     def sync_world(self, *, force: bool = False) -> bool:
@@ -675,6 +753,7 @@ class HapticService:
                 "depth": s.depth,
                 "contact": s.contact,
                 "grasp_fingers": list(s.grasp_fingers),
+                "touching": [f for i, f in enumerate(FINGERS) if s.touching >> i & 1],
                 "seq": s.seq,
                 "pose_age_s": None if s.at is None else now - s.at,
                 "world_seq": self.world_seq,
@@ -682,6 +761,7 @@ class HapticService:
                 "counters": {**self.counters, "skipped": self.slot.overwritten},
             }
         out["latency"] = self.latency.summary()
+        out["loop"] = {"mode": "thread", **self.breakdown.summary()}
         out["objects"] = {n: [float(v) for v in p] for n, p in self.renderer.objects.items()}
         return out
 
@@ -690,14 +770,26 @@ class HapticService:
 class DeviceStream:
     """Everything the station runs for the device: the haptic loop, the recorder and its commands.
 
-    ``station`` is the input daemon (its ``model``, ``submit`` and ``config.task`` are used).
+    ``station`` is the input daemon (its ``model``, ``submit``, ``config.task`` and ``config.zenoh`` are
+    used). The loop runs in a process of its own (:class:`input_station.haptic_process.HapticProcess`)
+    when ``settings.process`` is set and the station listens on a TCP endpoint the process can connect
+    to; otherwise in a thread of the station (:class:`HapticService`).
     """
 
     def __init__(self, station: Any, settings: DeviceSettings) -> None:
         from input_station.recorder import Recorder, RecordService
 
         self.recorder = Recorder(default_rate=settings.record_rate, max_duration=settings.max_record_s)
-        self.haptics = HapticService(settings, station.model, self.recorder)
+        endpoint = loop_endpoint(station.config.zenoh.listen) if settings.process else None
+        self.haptics: Any
+        if endpoint is not None:
+            from input_station.haptic_process import HapticProcess
+
+            self.haptics = HapticProcess(settings, station.model, self.recorder, endpoint=endpoint)
+        else:
+            if settings.process:
+                log.warning("no TCP listen endpoint for the haptic process to connect to: loop in a thread")
+            self.haptics = HapticService(settings, station.model, self.recorder)
         self.records = RecordService(
             self.recorder, station.submit, self.haptics.object_pose, station.config.task
         )
@@ -715,3 +807,19 @@ class DeviceStream:
         out = self.haptics.snapshot()
         out["recording"] = {**self.recorder.status(), "last_job_id": self.records.last_job_id}
         return out
+
+
+def loop_endpoint(listen: list[str]) -> str | None:
+    """The endpoint a process on this machine connects to for one of the station's ``listen``
+    endpoints: the first TCP one, an unspecified address (``0.0.0.0``, ``[::]``) as loopback."""
+    for ep in listen:
+        proto, _, rest = ep.partition("/")
+        if proto != "tcp":
+            continue
+        host, _, port = rest.split("#")[0].rpartition(":")
+        if host in ("0.0.0.0", ""):
+            host = "127.0.0.1"
+        elif host in ("[::]", "::"):
+            host = "[::1]"
+        return f"tcp/{host}:{port}"
+    return None

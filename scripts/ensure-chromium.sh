@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The browser tests (tests/test_display.py) drive Debian's Chromium headless over its DevTools protocol.
+# The browser tests (tests/test_console.py) drive Debian's Chromium headless over its DevTools protocol.
 # Install it from Debian's packages when it is missing and we may (root with apt-get); otherwise say what
 # is needed and exit 0: the browser tests then skip with that message (a failure under CI=true). Prints
 # the browser's path if found.
