@@ -12,7 +12,7 @@
 - ``GET /jobs``, ``GET /jobs/{id}``: jobs as the operator sees them, delayed by the link.
 - ``POST /jobs/{id}/cancel`` (token).
 - ``GET /health``: the remote site's reachability, counters, the local model.
-- ``GET /`` and ``GET /display/...``: the predictive display (:mod:`input_station.display`).
+- ``GET /`` and ``/console/...``: the operator console (:mod:`input_station.console`).
 """
 
 from __future__ import annotations
@@ -29,8 +29,8 @@ from common.messages import TaskSettings
 from common.operator import Demonstration
 from common.service import bearer_guard
 from common.vocabulary import ObjectKindName
+from input_station.console import create_router as create_console_router
 from input_station.demos import MAX_FILE_BYTES
-from input_station.display import create_router as create_display_router
 from input_station.local_model import LocalModel
 from input_station.store import InputJob, InputStore
 from input_station.uploads import MULTIPART_OVERHEAD, DemonstrationUpload, Refused, spool_body
@@ -138,5 +138,5 @@ def create_app(control: InputControl, token: str = "", default_task: TaskSetting
         return control.health()
 
     app.include_router(jobs)
-    app.include_router(create_display_router(control))  # GET /, /display/*: the predictive display
+    app.include_router(create_console_router(control, token))  # GET /, /console/*: the operator console
     return app

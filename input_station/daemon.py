@@ -96,6 +96,9 @@ class InputDaemon(Station):
         self.outbox: Outbox[str] = Outbox(expected_delay=config.expected_delay)
         self.device: DeviceStream | None = None  # the haptic device stream (input_station.haptics)
         self.uploads = UploadWorker()  # uploads are parsed in a process of their own
+        self.console: Any = (
+            None  # the operator console's server side (input_station.console), set by its routes
+        )
         self.route(keys.Kind.JOB_ACK, JobAck, self._on_ack)
         self.route(keys.Kind.JOB_STATUS, JobStatus, self._on_status)
         self.route(keys.Kind.JOB_RESULT, JobResult, self._on_result)
@@ -127,7 +130,8 @@ class InputDaemon(Station):
         return self
 
     def close(self) -> None:
-        self.close_link(unlink=[self.device.close] if self.device is not None else [])
+        parts = (self.console, self.device)  # the console is a device on the stream: it goes first
+        self.close_link(unlink=[part.close for part in parts if part is not None])
         self.uploads.close()
         self.store.close()
         if self.token_file is not None:

@@ -329,9 +329,7 @@ class HapticProcess:
         :data:`SCENE_REPEAT` seconds as well."""
         seq = self.local_model.world_seq
         moved = False
-        if force or (
-            seq != self.world_seq and not (self.recorder is not None and self.recorder.recording)
-        ):
+        if force or (seq != self.world_seq and not (self.recorder is not None and self.recorder.recording)):
             poses = {name: self.local_model.pose(name) for name in self.renderer.objects}
             self.renderer.set_objects(poses)
             with self._lock:
