@@ -155,10 +155,13 @@ def scene_geometry(renderer: Any) -> dict[str, Any]:
     }
 
 
-def hand_bodies(renderer: Any, hand_pose: Any, grip: float, objects: Any = None) -> list[list[float]]:
+def hand_bodies(
+    renderer: Any, hand_pose: Any, grip: float, objects: Any = None
+) -> tuple[list[list[float]], list[str]]:
     """``[x, y, z, qw, qx, qy, qz]`` of each hand body (the order of ``scene_geometry``'s
     ``hand_bodies``) with the tool point at ``hand_pose`` and the grip closing the fingers only until they
-    meet an object, as the tendon would (the picture; the haptic query keeps the commanded curl)."""
+    meet an object, as the tendon would (the picture; the haptic query keeps the commanded curl), and the
+    fingers that closed on an object."""
     m = renderer.model
     ids = [b for b in range(m.nbody) if m.body_rootid[b] == renderer.scene.hand_body_id]
     with renderer._display_lock:
@@ -175,13 +178,15 @@ def hand_bodies(renderer: Any, hand_pose: Any, grip: float, objects: Any = None)
                     d.qpos[adr + 3 : adr + 7] = frames.euler_to_quat(q[3:6])
         hp = np.asarray(hand_pose, dtype=float)
         renderer._place_hand(d, hp[:3], hp[3:6], grip)
+        held: list[str] = []
         if grip >= renderer.params.grasp_grip:
-            renderer._close_on_objects(d)
+            stopped = renderer._close_on_objects(d)
+            held = [f for f, s in zip(FINGERS, stopped, strict=True) if s]
         mujoco.mj_kinematics(m, d)
         out = [_r([*d.xpos[b], *d.xquat[b]], 5) for b in ids]
         if saved is not None:
             d.qpos[:] = saved
-        return out
+        return out, held
 
 
 # ---------------------------------------------------------------------------------------------- device
@@ -597,7 +602,8 @@ def create_router(control: Any, token: str = "") -> APIRouter:
                 input_id, pose, grip = sent
                 hand = pose.copy()
                 hand[:3] = fb.proxy
-                bodies = hand_bodies(renderer, hand, grip)
+                bodies, held = hand_bodies(renderer, hand, grip)
+                touching = [f for i, f in enumerate(FINGERS) if fb.fingers >> i & 1 or f in held]
                 await ws.send_text(
                     json.dumps(
                         {
@@ -609,9 +615,10 @@ def create_router(control: Any, token: str = "") -> APIRouter:
                             "depth": round(fb.depth, 6),
                             "proxy": _r(fb.proxy),
                             "contact": fb.contact,
-                            "grasping": fb.grasping,
+                            "grasping": fb.grasping or bool(held),
+                            "holding": held,
                             "recording": fb.recording,
-                            "touching": [f for i, f in enumerate(FINGERS) if fb.fingers >> i & 1],
+                            "touching": touching,
                             "palm": bool(fb.fingers >> 5 & 1),
                             "latency_ms": round(fb.latency * 1e3, 3),
                             "device": _r(pose),
@@ -711,6 +718,7 @@ def _plan(control: Any, console: Console, job_id: str) -> dict[str, Any]:
     stream = console.stream
     renderer = stream.haptics.renderer if stream is not None else _fallback_renderer()
     result = job.result or {}
+    bodies, held = hand_bodies(renderer, goal, 1.0, {name: reported})
     return {
         "job_id": job_id,
         "object": name,
@@ -722,5 +730,6 @@ def _plan(control: Any, console: Console, job_id: str) -> dict[str, Any]:
         "state": job.state,
         "fingers": result.get("fingers"),
         "lifted": result.get("lifted"),
-        "bodies": hand_bodies(renderer, goal, 1.0, {name: reported}),
+        "bodies": bodies,
+        "holding": held,
     }

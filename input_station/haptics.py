@@ -393,10 +393,11 @@ class HapticRenderer:
         )
 
     # ------------------------------------------------------------------ display
-    def _close_on_objects(self, d: mujoco.MjData, sweep: int = 12, refine: int = 4) -> None:
+    def _close_on_objects(self, d: mujoco.MjData, sweep: int = 12, refine: int = 4) -> NDArray[np.bool_]:
         """Curl each finger only until it first touches an object, as the tendon's adaptive closing would
         (for the picture only: the haptic query keeps the commanded curl). A fully curled finger can pass
-        over an object it would have met on the way, so the curl is swept from open, then bisected."""
+        over an object it would have met on the way, so the curl is swept from open, then bisected.
+        Returns which fingers (``FINGERS`` order) stopped on an object."""
         m, adr = self.model, self._flex_adr.reshape(len(FINGERS), 3)
         target = d.qpos[adr[:, 0]].copy()
 
@@ -431,6 +432,7 @@ class HapticRenderer:
             hi = np.where(stopped & hit, mid, hi)
             lo = np.where(stopped & ~hit, mid, lo)
         d.qpos[adr] = lo[:, None]
+        return stopped
 
     def frame(
         self, hand_pose: ArrayLike | None, grip: float, objects: Mapping[str, ArrayLike] | None = None

@@ -274,10 +274,14 @@ function pump(now, eventTime) {
 function send(now, eventTime) {
   if (!socket || socket.readyState !== WebSocket.OPEN || !mmt.ready) return;
   const msg = JSON.stringify([mmt.pose.map((x) => +x.toFixed(6)), vel.map((x) => +x.toFixed(5)), +mmt.grip.toFixed(4)]);
-  if (msg === lastMsg && now - lastSent < KEEPALIVE && eventTime === undefined) return;
+  const same = msg === lastMsg && eventTime === undefined;
+  if (same && now - lastSent < KEEPALIVE) return;
   lastMsg = msg;
   lastSent = now;
-  mmt.inputId += 1;
+  if (!same) {
+    mmt.inputId += 1; // a keep-alive repeats the input it keeps alive
+    $("hand-pos").dataset.settled = "false"; // until the answer to this input is drawn
+  }
   if (eventTime !== undefined) mmt.pendingInputs.push([mmt.inputId, eventTime]);
   socket.send(JSON.stringify({ type: "pose", id: mmt.inputId, pose: mmt.pose, vel, grip: mmt.grip }));
 }
@@ -285,26 +289,33 @@ function send(now, eventTime) {
 function typing(e) { return e.target && (e.target.tagName === "INPUT" || e.target.tagName === "SELECT"); }
 const DRIVE = new Set(["KeyW", "KeyA", "KeyS", "KeyD", "KeyR", "KeyF", "KeyJ", "KeyL", "KeyI", "KeyK", "KeyU",
   "KeyO", "ShiftLeft", "ShiftRight"]);
+// When an input happened, on performance.now's clock (an event's own stamp if it is on that clock).
+function eventTime(e) {
+  const now = performance.now();
+  return e && Math.abs(now - e.timeStamp) < 1000 ? Math.min(e.timeStamp, now) : now;
+}
 window.addEventListener("keydown", (e) => {
   if (typing(e)) return;
   if (e.code === "Space") {
     e.preventDefault();
-    if (!e.repeat) toggleGrip(e.timeStamp);
+    if (!e.repeat) toggleGrip(eventTime(e));
     return;
   }
-  if (e.code === "KeyH" && !e.repeat) { goHome(e.timeStamp); return; }
+  if (e.code === "KeyH" && !e.repeat) { goHome(eventTime(e)); return; }
   if (!DRIVE.has(e.code)) return;
   e.preventDefault();
   if (keys.has(e.code)) return;
-  pump(e.timeStamp / 1000); // up to the press at the old velocity
+  const now = performance.now() / 1000;
+  pump(now); // up to the press at the old velocity
   keys.add(e.code);
-  pump(e.timeStamp / 1000, e.timeStamp);
+  pump(now, eventTime(e));
 });
 window.addEventListener("keyup", (e) => {
   if (!keys.has(e.code)) return;
-  pump(e.timeStamp / 1000);
+  const now = performance.now() / 1000;
+  pump(now);
   keys.delete(e.code);
-  pump(e.timeStamp / 1000, e.timeStamp);
+  pump(now, eventTime(e));
 });
 window.addEventListener("blur", () => keys.clear());
 
@@ -317,8 +328,8 @@ function goHome(t) {
   mmt.gripTarget = 0;
   pump(performance.now() / 1000, t);
 }
-$("grip").addEventListener("click", (e) => toggleGrip(e.timeStamp));
-$("home").addEventListener("click", (e) => goHome(e.timeStamp));
+$("grip").addEventListener("click", (e) => toggleGrip(eventTime(e)));
+$("home").addEventListener("click", (e) => goHome(eventTime(e)));
 
 // Mouse: Ctrl+drag moves the hand in the view plane (right and up on the screen), Ctrl+wheel along the
 // depth, Alt+drag turns it (yaw from horizontal motion, pitch from vertical); plain drags orbit and pan.
@@ -343,7 +354,7 @@ canvas.addEventListener("pointermove", (e) => {
     const up = new THREE.Vector3().setFromMatrixColumn(camera.matrixWorld, 1);
     moveBy(right.multiplyScalar(dx * perPixel).addScaledVector(up, -dy * perPixel), [0, 0, 0]);
   }
-  pump(performance.now() / 1000, e.timeStamp);
+  pump(performance.now() / 1000, eventTime(e));
 });
 const endDrag = () => { drag = null; controls.enabled = true; };
 canvas.addEventListener("pointerup", endDrag);
@@ -353,7 +364,7 @@ canvas.addEventListener("wheel", (e) => {
   e.preventDefault();
   e.stopImmediatePropagation();
   moveBy(viewAxes().fwd.multiplyScalar(-e.deltaY * 0.0002), [0, 0, 0]);
-  pump(performance.now() / 1000, e.timeStamp);
+  pump(performance.now() / 1000, eventTime(e));
 }, { passive: false, capture: true });
 
 // ------------------------------------------------------------------------------------------------ device
@@ -427,6 +438,9 @@ function drawAnswer() {
   pos.dataset.x = p[0].toFixed(4); pos.dataset.y = p[1].toFixed(4); pos.dataset.z = p[2].toFixed(4);
   pos.dataset.yaw = m.device[5].toFixed(4); pos.dataset.grip = m.grip.toFixed(3);
   pos.dataset.seq = String(m.seq);
+  pos.dataset.input = String(m.input);
+  // The picture is up to date: it shows the answer to the newest input, no key is held, the grip is still.
+  pos.dataset.settled = String(m.input === mmt.inputId && keys.size === 0 && mmt.grip === mmt.gripTarget && !m.replaying);
   pos.textContent = `hand x ${p[0].toFixed(3)} y ${p[1].toFixed(3)} z ${p[2].toFixed(3)} m · yaw ${m.device[5].toFixed(2)}`
     + ` · grip ${m.grip.toFixed(2)}${m.replaying ? " · replaying" : ""}`;
   const fe = $("force");
