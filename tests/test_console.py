@@ -393,6 +393,92 @@ def _artifacts() -> Path:
     return Path(os.environ.get("MMT_TEST_ARTIFACTS") or ROOT / "out" / "test-artifacts")
 
 
+FAKE_PAD = """
+window.__pad = { axes: [0, 0, 0, 0], rumbles: [],
+                 buttons: Array.from({ length: 16 }, () => ({ value: 0, pressed: false })) };
+const rumble = (kind, p) => { window.__pad.rumbles.push(p); return Promise.resolve("complete"); };
+navigator.getGamepads = () => [{ connected: true, id: "test pad", index: 0, mapping: "standard",
+  axes: window.__pad.axes, buttons: window.__pad.buttons, vibrationActuator: { playEffect: rumble } }];
+"""
+
+
+def test_the_mouse_and_a_gamepad_drive_the_hand(
+    station: tuple[InputDaemon, str], chromium: str, three: Path, tmp_path: Path
+) -> None:
+    """Ctrl+drag moves the hand in the view plane (sideways: horizontally; up: up); a gamepad's left
+    stick moves it, its right stick lifts it, its right trigger closes the hand, and pressing into the
+    table rumbles it. The gamepad is hardware: the page sees a stand-in through ``navigator.getGamepads``."""
+    _, url = station
+    browser = Browser(chromium, Path(tempfile.mkdtemp(dir=tmp_path)))
+    try:
+        browser.call("Page.addScriptToEvaluateOnNewDocument", source=FAKE_PAD)
+        browser.call("Page.navigate", url=f"{url}/#token={TOKEN}")
+        browser.wait_for("document.body.dataset.device === 'open'", "the device stream open", 120)
+        person = Person(browser)
+        browser.js("document.getElementById('home').click()")
+        start = person.hand(120)
+        view = browser.js(
+            "(() => { const r = document.querySelector('#view canvas').getBoundingClientRect();"
+            " return [r.x + r.width / 2, r.y + r.height / 2]; })()"
+        )
+        x, y = float(view[0]), float(view[1])
+
+        def ctrl_drag(dx: float, dy: float) -> None:
+            browser.call("Input.dispatchMouseEvent", type="mouseMoved", x=x, y=y, modifiers=2)
+            browser.call(
+                "Input.dispatchMouseEvent",
+                type="mousePressed",
+                x=x,
+                y=y,
+                button="left",
+                clickCount=1,
+                modifiers=2,
+            )
+            for k in range(1, 11):
+                browser.call(
+                    "Input.dispatchMouseEvent",
+                    type="mouseMoved",
+                    x=x + dx * k / 10,
+                    y=y + dy * k / 10,
+                    button="left",
+                    buttons=1,
+                    modifiers=2,
+                )
+            browser.call(
+                "Input.dispatchMouseEvent",
+                type="mouseReleased",
+                x=x + dx,
+                y=y + dy,
+                button="left",
+                clickCount=1,
+                modifiers=2,
+            )
+
+        ctrl_drag(150, 0)
+        side = person.hand()
+        moved = np.linalg.norm(side[:2] - start[:2])
+        assert moved > 0.02 and abs(side[2] - start[2]) < 0.2 * moved, (start, side)
+        ctrl_drag(0, -100)
+        up = person.hand()
+        assert up[2] - side[2] > 0.02, (side, up)
+
+        before = person.hand()
+        browser.js("window.__pad.axes[0] = 1")
+        time.sleep(0.4)
+        browser.js("window.__pad.axes[0] = 0")
+        after = person.hand()
+        assert np.linalg.norm(after[:2] - before[:2]) > 0.01, (before, after)
+        browser.js("window.__pad.axes[3] = 1")  # the right stick pulled back: down, into the table
+        browser.wait_for("document.getElementById('force').dataset.contact === 'true'", "the table", 60)
+        browser.js("window.__pad.axes[3] = 0")
+        browser.wait_for("window.__pad.rumbles.length > 0", "a rumble")
+        browser.js("window.__pad.buttons[7].value = 1")
+        browser.wait_for("document.getElementById('hand-pos').dataset.grip === '1.000'", "the grip closed")
+        assert browser.exceptions() == [] and browser.js("mmt.errors") == []
+    finally:
+        browser.close()
+
+
 # ---------------------------------------------------------------------------------------------- the person
 class Person:
     """Someone at the console: reads the hand's coordinates from the panel, presses keys until the hand is
@@ -495,6 +581,14 @@ def _teach(
             time.sleep(0.3)
             browser.click("#record")  # stop
             browser.wait_for("!document.getElementById('submit').disabled", "the recording kept")
+            browser.click("#replay")  # the recording over the local model: down to the box and up again
+            replay = "/replaying/.test(document.getElementById('hand-pos').textContent)"
+            browser.wait_for(replay, "the replay start")
+            lowest = 1.0
+            while browser.js(replay):
+                lowest = min(lowest, float(browser.js("document.getElementById('hand-pos').dataset.z")))
+                time.sleep(0.1)
+            assert lowest < 0.04, f"the replay never came down to the box (lowest {lowest:.3f} m)"
             browser.click("#submit")
             job_id = browser.wait_for("document.body.dataset.submitted", "the job submitted", 60)
 
