@@ -94,6 +94,7 @@ class RunOptions:
     token: str = ""
     quiet: bool = False
     avatar_extra: dict[str, Any] = field(default_factory=dict)
+    input_extra: dict[str, Any] = field(default_factory=dict)
     relay_extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -176,13 +177,18 @@ def write_configs(layout: Layout, opts: RunOptions) -> dict[str, Path]:
             avatar.setdefault(table, {}).update(values)
         else:
             avatar[table] = values
-    inp = {
+    inp: dict[str, Any] = {
         "store": w / "input.sqlite",
         "expected_delay": layout.expected_delay,
         "zenoh": {"listen": [layout.input_endpoint]},
         "http": {"port": layout.input_port, "token": layout.token},
         "task": {"learner": opts.learner, "seed": opts.seed},
     }
+    for table, values in opts.input_extra.items():
+        if isinstance(values, dict):
+            inp.setdefault(table, {}).update(values)
+        else:
+            inp[table] = values
     relay: dict[str, Any] = {
         "scenario": opts.scenario,
         "seed": opts.seed,
