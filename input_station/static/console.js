@@ -23,8 +23,10 @@ const mmt = {
   answer: null, // the station's latest answer (the virtual hand, the force)
   inputId: 0,
   latencies: [], // ms: input event → the answer to it drawn
-  pendingInputs: [], // [input id, event time] waiting for their answer to be drawn
+  arrivals: [], // ms: input event → the answer to it received (the rest of a latency waits for a frame)
+  pendingInputs: [], // [input id, event time, answer received] waiting for their answer to be drawn
   frames: 0,
+  frameGaps: [],
   answers: 0,
   jobs: [],
   planFor: null,
@@ -282,7 +284,7 @@ function send(now, eventTime) {
     mmt.inputId += 1; // a keep-alive repeats the input it keeps alive
     $("hand-pos").dataset.settled = "false"; // until the answer to this input is drawn
   }
-  if (eventTime !== undefined) mmt.pendingInputs.push([mmt.inputId, eventTime]);
+  if (eventTime !== undefined) mmt.pendingInputs.push([mmt.inputId, eventTime, null]);
   socket.send(JSON.stringify({ type: "pose", id: mmt.inputId, pose: mmt.pose, vel, grip: mmt.grip }));
 }
 
@@ -406,6 +408,7 @@ function onAnswer(m) {
   mmt.answer = m;
   mmt.answers += 1;
   mmt.answerArrived = performance.now();
+  for (const p of mmt.pendingInputs) if (p[0] <= m.input && p[2] === null) p[2] = mmt.answerArrived;
 }
 
 // Draw the latest answer: the virtual hand's bodies, the touching fingers, the force, the device inside.
@@ -465,9 +468,14 @@ function rumble(mag) {
 }
 
 // ------------------------------------------------------------------------------------------------ loop
-let drawnAnswer = 0;
+let drawnAnswer = 0, lastFrame = null;
 function frame(t) {
   requestAnimationFrame(frame);
+  if (lastFrame !== null) {
+    mmt.frameGaps.push(t - lastFrame); // ms between frames: how long an answer may wait to be drawn
+    if (mmt.frameGaps.length > 5000) mmt.frameGaps.shift();
+  }
+  lastFrame = t;
   pollGamepad();
   pump(performance.now() / 1000);
   if (mmt.answer && mmt.answers !== drawnAnswer) {
@@ -485,9 +493,10 @@ function frame(t) {
   const answered = mmt.answer ? mmt.answer.input : -1;
   const now = performance.now();
   while (mmt.pendingInputs.length && answered >= 0 && mmt.pendingInputs[0][0] <= answered) {
-    const [, at] = mmt.pendingInputs.shift();
+    const [, at, arrived] = mmt.pendingInputs.shift();
     mmt.latencies.push(now - at);
-    if (mmt.latencies.length > 5000) mmt.latencies.shift();
+    mmt.arrivals.push((arrived ?? now) - at);
+    if (mmt.latencies.length > 5000) { mmt.latencies.shift(); mmt.arrivals.shift(); }
   }
 }
 
