@@ -1,10 +1,11 @@
 """Haptic feedback latency at the input station, against the link's round trip (direct teleoperation).
 
-Run: ``python bench/haptics.py [--links lan moon] [--modes process thread] [--runs 3] [--seconds 10]
+Run: ``python bench/haptics.py [--links lan moon] [--modes rt process thread] [--runs 3] [--seconds 10]
 [--rate 1000] [--busy] [--job] [--json]``.
 
-For each link setting and each way of running the haptic loop (``process``: in a process of its own, the
-default, :mod:`input_station.haptic_process`; ``thread``: in a thread of the station), ``runs`` times, the
+For each link setting and each way of running the haptic loop (``rt``: in a process of its own under the
+real-time round-robin scheduler, the default, :mod:`input_station.haptic_process`; ``process``: the same
+process at ordinary priority; ``thread``: in a thread of the station), ``runs`` times, the
 three real daemons are started on loopback (``input_station.scenario.Stack``: avatar, input station, netem
 relay with the named scenario; no farm workers), and a device client in this process (its own Zenoh
 session, connected to the input station's domain like a device driver) streams poses at ``rate`` Hz for
@@ -79,7 +80,8 @@ def _busy(url: str, stop: threading.Event) -> None:
 
 def run_link(link: str, mode: str, seconds: float, rate: float, job: bool, busy: bool) -> dict[str, Any]:
     scenario = load_scenario(link)
-    opts = RunOptions(link, workers=0, quiet=True, input_extra={"device": {"process": mode == "process"}})
+    device = {"process": mode != "thread", "realtime_priority": 10 if mode == "rt" else 0}
+    opts = RunOptions(link, workers=0, quiet=True, input_extra={"device": device})
     stack = Stack(opts)
     load = os.getloadavg()[0]
     stop = threading.Event()
@@ -117,6 +119,7 @@ def run_link(link: str, mode: str, seconds: float, rate: float, job: bool, busy:
     return {
         "link": link,
         "mode": mode,
+        "sched": loop.get("sched", "other"),
         "busy": busy,
         "load": load,
         "p50_ms": pct(station, 50),
@@ -180,13 +183,29 @@ def summary(rows: list[dict[str, Any]]) -> str:
         runs = "  ".join(f"{v:6.3f}" for v in p99)
         med = f"{float(np.median(p99)):.3f}" if p99 else "—"
         out.append(f"station p99 ms, {key[0]:<7} {key[1]:<5}: {runs}   (median {med})")
+    by_run = {(r["mode"], r["link"], r["run"]): r["p99_ms"] for r in rows}
+    modes = list(dict.fromkeys(r["mode"] for r in rows))
+    for mode in modes[1:]:  # each run's p99 against the first mode's in the same round, same link
+        ratios = [
+            by_run[(mode, r["link"], r["run"])] / r["p99_ms"]
+            for r in rows
+            if r["mode"] == modes[0] and r["p99_ms"] and by_run.get((mode, r["link"], r["run"]))
+        ]
+        if ratios:
+            out.append(
+                f"p99 {mode} / {modes[0]} (same round and link): "
+                + "  ".join(f"{x:.2f}" for x in ratios)
+                + f"   (median {float(np.median(ratios)):.2f}, {len(ratios)} pairs)"
+            )
     return "\n".join(out)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--links", nargs="+", default=["lan", "moon"], help="scenario names")
-    parser.add_argument("--modes", nargs="+", default=["process", "thread"], choices=["process", "thread"])
+    parser.add_argument(
+        "--modes", nargs="+", default=["rt", "process", "thread"], choices=["rt", "process", "thread"]
+    )
     parser.add_argument("--runs", type=int, default=3, help="runs of each setting")
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--rate", type=float, default=1000.0)
@@ -209,6 +228,8 @@ def main() -> None:
         busy = "; console state polled at 20 Hz" if args.busy else ""
         print(f"{args.rate:.0f} Hz for {args.seconds:.0f} s per run{busy}")
         print(table(rows))
+        scheds = sorted({(r["mode"], r["sched"]) for r in rows})
+        print("the loop's scheduler: " + ", ".join(f"{m} {s}" for m, s in scheds))
         print(summary(rows))
         print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 

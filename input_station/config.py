@@ -50,7 +50,13 @@ class DeviceSettings(BaseModel):
     ``switch_interval`` (s) caps the interpreter's thread switch interval so the rendering thread gets the
     GIL quickly (``sys.setswitchinterval``, process-wide). ``process`` runs the haptic loop in a process
     of its own (:mod:`input_station.haptic_process`: it then shares no interpreter lock with the station's
-    API, console and recorder). ``stream_rate`` (Hz) is the rate of the station's own device, the operator
+    API, console and recorder). ``realtime_priority`` (1–99) puts that process under the kernel's
+    round-robin real-time scheduler (``SCHED_RR``) at that priority, so on a busy machine a pose that
+    arrives does not wait behind every other runnable process for a CPU (the tail measured by
+    ``bench/haptics.py``); 0 leaves it to the ordinary scheduler. It needs ``CAP_SYS_NICE`` (root) or an
+    ``rtprio`` limit; without either the loop runs at ordinary priority and says so in its health and log.
+    The kernel still keeps 5 % of every second for ordinary processes (``sched_rt_runtime_us``).
+    ``stream_rate`` (Hz) is the rate of the station's own device, the operator
     console: it streams the operator's pose at this rate, as a hardware driver does, whatever the
     browser's frame rate.
     """
@@ -65,6 +71,7 @@ class DeviceSettings(BaseModel):
     max_record_s: Annotated[float, Field(gt=0.0, le=3600.0)] = 300.0
     switch_interval: Annotated[float, Field(ge=0.0, le=0.005)] = 0.0005
     process: bool = True
+    realtime_priority: Annotated[int, Field(ge=0, le=99)] = 10
     stream_rate: Annotated[float, Field(ge=10.0, le=1000.0)] = 1000.0
 
 

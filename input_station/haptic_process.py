@@ -12,6 +12,14 @@ interval (its ``render`` part grows). In a process of its own the loop's only co
 threads, which hand it the poses; a garbage collection there is rare and short (the objects of the
 set-up are frozen out of it, :func:`gc.freeze`).
 
+What a process alone does not fix is the machine: measured on a shared 2-core machine
+(``bench/haptics.py``), the slowest poses spent their time neither in a garbage collection nor waiting for
+an interpreter lock the station held, but in the render step and the hand-over being preempted by other
+processes (the ``render`` and ``wait`` parts of the tail grew with the load average, in the process as
+in the thread). So the process asks for the kernel's real-time round-robin scheduler
+(:func:`realtime`, ``device.realtime_priority``): a pose that arrives then runs at once instead of
+queueing behind every runnable process.
+
 How it is wired
 ---------------
 The child (:func:`serve`, started with the ``spawn`` context) opens its own Zenoh session connected to the
@@ -36,6 +44,7 @@ import contextlib
 import gc
 import logging
 import multiprocessing as mp
+import os
 import queue
 import threading
 import time
@@ -121,6 +130,22 @@ class SceneFeed:
         return self._poses[name].copy()
 
 
+def realtime(priority: int) -> str:
+    """Put this process under ``SCHED_RR`` at ``priority`` (0: leave it alone); what it runs under now,
+    for the health report: ``"rr:<priority>"``, ``"other"`` or ``"other (<why not>)"``.
+
+    Called before the process opens its Zenoh session: the session's threads (which receive the poses
+    and hand them over) are created afterwards and inherit the policy, as does the loop thread."""
+    if priority <= 0:
+        return "other"
+    try:
+        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(priority))
+    except (OSError, AttributeError) as exc:  # no CAP_SYS_NICE / rtprio limit, or not Linux
+        log.warning("haptic loop: no real-time priority (%s); it runs at ordinary priority", exc)
+        return f"other ({exc.__class__.__name__}: {exc})"
+    return f"rr:{os.sched_getparam(0).sched_priority}"
+
+
 def serve(endpoint: str, settings: dict[str, Any], stop: Any, ready: Any) -> None:
     """The child process: the haptic loop on its own Zenoh session, connected to ``endpoint``, until
     ``stop`` (a multiprocessing event) is set or the station's process is gone."""
@@ -130,6 +155,7 @@ def serve(endpoint: str, settings: dict[str, Any], stop: Any, ready: Any) -> Non
 
     configure_logging("WARNING")
     device = DeviceSettings.model_validate(settings)
+    sched = realtime(device.realtime_priority)
     session = open_session(ZenohSettings(mode="client", connect=[endpoint]))
     feed = SceneFeed()
     scene_sub = session.declare_subscriber(SCENE_KEY, feed.offer)
@@ -150,7 +176,7 @@ def serve(endpoint: str, settings: dict[str, Any], stop: Any, ready: Any) -> Non
                     {
                         "counters": snap["counters"],
                         "latency": snap["latency"],
-                        "loop": {**snap["loop"], "mode": "process"},
+                        "loop": {**snap["loop"], "mode": "process", "sched": sched},
                         "world_seq": snap["world_seq"],
                     }
                 )

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import math
+import os
 import struct
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 
@@ -190,3 +193,53 @@ def test_the_cli_replays_a_file_and_reports(
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["sent"] + out["late"] == 50 and out["answered"] >= 1 and out["record"] is None
     assert dev.main(["replay", str(tmp_path) + "/missing.csv", "--connect", endpoint]) == 2
+
+
+def _may_use_realtime() -> bool:
+    """Whether a process here may take the real-time scheduler (root with CAP_SYS_NICE, or an rtprio
+    limit): a child tries it."""
+    probe = "import os; os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(10))"
+    return subprocess.run([sys.executable, "-c", probe], check=False, capture_output=True).returncode == 0
+
+
+@pytest.mark.parametrize("priority", [10, 0])
+def test_the_haptic_process_answers_under_the_scheduler_it_reports(priority: int) -> None:
+    """The loop in its own process (``device.process``) answers a device pressing into the table, and runs
+    under the real-time round-robin scheduler at the configured priority where the machine allows it (as
+    the kernel sees the process, not only as it says), under the ordinary one with priority 0."""
+    from input_station.haptic_process import HapticProcess
+
+    endpoint = free_loopback_endpoint()
+    session = open_session(ZenohSettings(listen=[endpoint]))
+    settings = DeviceSettings(realtime_priority=priority)
+    loop = HapticProcess(settings, LocalModel(), Recorder(), endpoint=endpoint)
+    try:
+        loop.start(session)
+        assert loop.wait_ready(120), "the haptic process never started"
+        pid = loop.pid
+        assert pid is not None and pid != os.getpid()
+        with dev.DeviceClient.connect(endpoint) as client:
+            client.wait_ready([-0.25, -0.15, 0.30, 0.0, 0.0, 0.0])
+            seq = client.send([-0.25, -0.15, 0.003, 0.0, 0.0, 0.0], 0.0)
+            deadline = time.monotonic() + 10.0
+            while (fb := client.latest) is None or fb.seq < seq:
+                assert time.monotonic() < deadline, "no answer to the pressing pose"
+                time.sleep(0.005)
+            assert fb.contact and fb.force[2] > 0
+            deadline = time.monotonic() + 10.0
+            while "sched" not in loop.snapshot()["loop"]:  # the child reports once a second
+                assert time.monotonic() < deadline, "the haptic process never reported its loop"
+                time.sleep(0.05)
+        sched = loop.snapshot()["loop"]["sched"]
+        policy = os.sched_getscheduler(pid)
+        if priority and _may_use_realtime():
+            assert sched == f"rr:{priority}" and policy == os.SCHED_RR
+            assert os.sched_getparam(pid).sched_priority == priority
+        elif priority:
+            assert sched.startswith("other (") and policy == os.SCHED_OTHER  # says why not
+        else:
+            assert sched == "other" and policy == os.SCHED_OTHER
+    finally:
+        loop.close()
+        session.close()
+    assert loop._proc is not None and not loop._proc.is_alive()
