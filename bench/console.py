@@ -16,7 +16,10 @@ Columns: ``drawn`` is input → answer drawn (p50, p90, p99, max); ``received`` 
 (the rest of ``drawn`` is waiting for the next frame and drawing it); ``frame`` is the time between two
 frames (p50, p99): a headless browser without a GPU draws with the CPU, so on a loaded machine its frames
 come slower than the 60 Hz a display gives. Target: ``drawn`` p99 within one frame at 60 Hz (16.7 ms).
-The summary line gives the p99 of every run side by side. ``--json`` prints one JSON object per run.
+``drawn`` ends when the frame's draw calls are made on the page's thread; the compositor puts the picture on
+the screen after that (not measured: a headless browser has no screen). The summary line gives the p99 of
+every run side by side, and how much of each run's median is the answer's trip and how much the wait for
+a frame. ``--json`` prints one JSON object per page.
 """
 
 from __future__ import annotations
@@ -45,7 +48,7 @@ TAPS = (("KeyD", "KeyA"), ("KeyW", "KeyS"))  # each pair taps there and back: th
 
 
 def run_page(browser: Browser, url: str, inputs: int, rng: random.Random) -> dict[str, Any]:
-    """One page: load, warm up, ``inputs`` timed key events; the page's own timings."""
+    """One page at ``url``: load, warm up, ``inputs`` timed key events; the page's own timings."""
     browser.call("Page.navigate", url=url)
     browser.wait_for("document.body.dataset.ready === 'true'", "the scene", 120)
     browser.wait_for("document.body.dataset.device === 'open'", "the device stream open", 120)
@@ -96,8 +99,8 @@ def table(rows: list[dict[str, Any]]) -> str:
     lines = [
         f"{'run':>3} {'load':>5} {'inputs':>6} {'drawn':>7} {'p90':>7} {'p99':>7} {'max':>7} "
         f"{'recvd':>7} {'p99':>7} {'frame':>7} {'p99':>7} {'≤16.7':>6} {'px':>5}",
-        f"{'':>3} {'':>5} {'':>6} {'p50 ms':>7} {'ms':>7} {'ms':>7} {'ms':>7} {'p50 ms':>7} {'ms':>7} "
-        f"{'p50 ms':>7} {'ms':>7} {'ms':>6} {'ratio':>5}",
+        f"{'':>3} {'':>5} {'':>6} {'p50 ms':>7} {'ms':>7} {'ms':>7} {'ms':>7} {'p50 ms':>7} "
+        f"{'ms':>7} {'p50 ms':>7} {'ms':>7} {'ms':>6} {'ratio':>5}",
     ]
     for r in rows:
         within = "—" if r["within_frame"] is None else f"{100 * r['within_frame']:.0f}%"
@@ -146,6 +149,11 @@ def main() -> None:
         print(table(rows))
         p99 = [r["drawn_p99_ms"] for r in rows if r["drawn_p99_ms"] is not None]
         print("input → drawn p99 ms per run: " + "  ".join(f"{v:.1f}" for v in p99))
+        share = [r["received_p50_ms"] / r["drawn_p50_ms"] for r in rows if r["drawn_p50_ms"]]
+        print(
+            "received p50 / drawn p50 per run (the rest waits for a frame): "
+            + "  ".join(f"{x:.2f}" for x in share)
+        )
         print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 

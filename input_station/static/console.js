@@ -468,7 +468,31 @@ function rumble(mag) {
 }
 
 // ------------------------------------------------------------------------------------------------ loop
+// Answers are drawn at the animation frame. (Drawing the answer to a new input the moment it arrives,
+// between frames, was tried: it moves the drawing earlier but, as far as we know Chromium's pipeline, not
+// the picture on the screen, which a WebGL canvas reaches with the next frame's commit; waiting there for
+// the drawing to finish also made the frames three times slower, bench/console.py.)
 let drawnAnswer = 0, lastFrame = null;
+function draw() {
+  if (mmt.answer && mmt.answers !== drawnAnswer) {
+    drawnAnswer = mmt.answers;
+    drawAnswer();
+  }
+  const r0 = performance.now();
+  renderer.render(scene3, camera);
+  mmt.renderMs = (mmt.renderMs || 0) * 0.8 + 0.2 * (performance.now() - r0);
+  adaptResolution();
+  // Inputs whose answer is in this frame's picture: input → drawn latency.
+  const answered = mmt.answer ? mmt.answer.input : -1;
+  const now = performance.now();
+  while (answered >= 0 && mmt.pendingInputs.length && mmt.pendingInputs[0][0] <= answered) {
+    const [, at, arrived] = mmt.pendingInputs.shift();
+    mmt.latencies.push(now - at);
+    mmt.arrivals.push((arrived ?? now) - at);
+    if (mmt.latencies.length > 5000) { mmt.latencies.shift(); mmt.arrivals.shift(); }
+  }
+}
+
 function frame(t) {
   requestAnimationFrame(frame);
   if (lastFrame !== null) {
@@ -478,44 +502,33 @@ function frame(t) {
   lastFrame = t;
   pollGamepad();
   pump(performance.now() / 1000);
-  if (mmt.answer && mmt.answers !== drawnAnswer) {
-    drawnAnswer = mmt.answers;
-    drawAnswer();
-  }
   controls.update();
-  const r0 = performance.now();
-  renderer.render(scene3, camera);
-  mmt.renderMs = (mmt.renderMs || 0) * 0.9 + 0.1 * (performance.now() - r0);
-  adaptResolution(t);
+  draw();
   mmt.frames += 1;
   document.body.dataset.frames = String(mmt.frames);
-  // Inputs whose answer is on the screen now: input → drawn latency.
-  const answered = mmt.answer ? mmt.answer.input : -1;
-  const now = performance.now();
-  while (mmt.pendingInputs.length && answered >= 0 && mmt.pendingInputs[0][0] <= answered) {
-    const [, at, arrived] = mmt.pendingInputs.shift();
-    mmt.latencies.push(now - at);
-    mmt.arrivals.push((arrived ?? now) - at);
-    if (mmt.latencies.length > 5000) { mmt.latencies.shift(); mmt.arrivals.shift(); }
-  }
 }
 
-// A software-rendered WebGL (no GPU, as in a headless browser) is bound by the pixels it fills: when
-// frames come slower than 40 ms apart, draw fewer pixels (down to a quarter), so the answer is shown soon.
-let frameWindow = [];
-function adaptResolution(t) {
-  frameWindow.push(t);
-  if (frameWindow.length < 20) return;
-  const interval = (frameWindow[frameWindow.length - 1] - frameWindow[0]) / (frameWindow.length - 1);
-  frameWindow = [];
+// A software-rendered WebGL (no GPU, as in a headless browser) is bound by the pixels it fills: while a
+// picture takes more than 8 ms to draw or frames come more than 40 ms apart (over the last second), draw
+// fewer pixels (down to an eighth of them), so the answer is shown soon. Checked at every draw, also the
+// ones between frames: a slow picture must not keep the next frame from coming.
+let adaptFrom = null, adaptFrames = 0;
+function adaptResolution() {
+  const now = performance.now();
+  if (adaptFrom === null) { adaptFrom = now; adaptFrames = mmt.frames; return; }
+  if (now - adaptFrom < 1000) return;
+  const frames = mmt.frames - adaptFrames;
+  const interval = frames > 0 ? (now - adaptFrom) / frames : now - adaptFrom;
+  adaptFrom = now; adaptFrames = mmt.frames;
   mmt.frameMs = interval;
-  if (interval > 40 && pixelRatio > 0.5) {
-    pixelRatio = Math.max(0.5, pixelRatio * 0.7);
+  if ((interval > 40 || mmt.renderMs > 8) && pixelRatio > 0.35) {
+    pixelRatio = Math.max(0.35, pixelRatio * 0.7);
     renderer.setPixelRatio(pixelRatio);
     renderer.setSize(host.clientWidth, host.clientHeight);
   }
   mmt.pixelRatio = pixelRatio;
 }
+mmt.pixelRatio = pixelRatio;
 
 // ------------------------------------------------------------------------------------------------ panel
 function say(text) { $("message").textContent = text; }
