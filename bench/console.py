@@ -12,14 +12,15 @@ it (the virtual hand's bodies, the force, the touching fingers), and to the answ
 device WebSocket. The answer's path is the page → WebSocket → the station's console device → the device
 stream on Zenoh → the haptic loop (its own process) → back the same way.
 
-Columns: ``drawn`` is input → answer drawn (p50, p90, p99, max); ``received`` is input → answer received
-(the rest of ``drawn`` is waiting for the next frame and drawing it); ``frame`` is the time between two
-frames (p50, p99): a headless browser without a GPU draws with the CPU, so on a loaded machine its frames
-come slower than the 60 Hz a display gives. Target: ``drawn`` p99 within one frame at 60 Hz (16.7 ms).
-``drawn`` ends when the frame's draw calls are made on the page's thread; the compositor puts the picture on
-the screen after that (not measured: a headless browser has no screen). The summary line gives the p99 of
-every run side by side, and how much of each run's median is the answer's trip and how much the wait for
-a frame. ``--json`` prints one JSON object per page.
+Columns: ``drawn`` is input → answer drawn (p50, p90, p99, max); ``received`` is input → answer received (the
+rest of ``drawn`` is waiting for the next frame and drawing it); ``frame`` is the time between two frames
+(p50, p99), ``render`` the time the page's three.js render call takes (a moving average), ``px`` the page's
+pixel ratio (it draws fewer pixels while drawing is slow): a headless browser without a GPU draws with the
+CPU, so on a loaded machine its frames come slower than the 60 Hz a display gives. Target: ``drawn`` p99
+within one frame at 60 Hz (16.7 ms). ``drawn`` ends when the frame's draw calls are made on the page's thread;
+the compositor puts the picture on the screen after that (not measured: a headless browser has no screen). The
+summary line gives the p99 of every run side by side, and how much of each run's median is the answer's trip
+and how much the wait for a frame. ``--json`` prints one JSON object per page.
 """
 
 from __future__ import annotations
@@ -89,6 +90,7 @@ def run_page(browser: Browser, url: str, inputs: int, rng: random.Random) -> dic
         "frame_p99_ms": pct(gaps, 99),
         "within_frame": float(np.mean(drawn <= FRAME_60HZ_MS)) if drawn.size else None,
         "pixel_ratio": browser.js("mmt.pixelRatio"),
+        "render_ms": browser.js("mmt.renderMs"),
     }
 
 
@@ -98,9 +100,9 @@ def table(rows: list[dict[str, Any]]) -> str:
 
     lines = [
         f"{'run':>3} {'load':>5} {'inputs':>6} {'drawn':>7} {'p90':>7} {'p99':>7} {'max':>7} "
-        f"{'recvd':>7} {'p99':>7} {'frame':>7} {'p99':>7} {'≤16.7':>6} {'px':>5}",
+        f"{'recvd':>7} {'p99':>7} {'frame':>7} {'p99':>7} {'≤16.7':>6} {'px':>5} {'render':>6}",
         f"{'':>3} {'':>5} {'':>6} {'p50 ms':>7} {'ms':>7} {'ms':>7} {'ms':>7} {'p50 ms':>7} "
-        f"{'ms':>7} {'p50 ms':>7} {'ms':>7} {'ms':>6} {'ratio':>5}",
+        f"{'ms':>7} {'p50 ms':>7} {'ms':>7} {'ms':>6} {'ratio':>5} {'ms':>6}",
     ]
     for r in rows:
         within = "—" if r["within_frame"] is None else f"{100 * r['within_frame']:.0f}%"
@@ -108,7 +110,7 @@ def table(rows: list[dict[str, Any]]) -> str:
             f"{r['run']:>3d} {r['load']:>5.1f} {r['inputs']:>6d} {f(r['drawn_p50_ms'])} "
             f"{f(r['drawn_p90_ms'])} {f(r['drawn_p99_ms'])} {f(r['drawn_max_ms'])} {f(r['received_p50_ms'])} "
             f"{f(r['received_p99_ms'])} {f(r['frame_p50_ms'])} {f(r['frame_p99_ms'])} {within:>6} "
-            f"{r['pixel_ratio'] or 0:>5.2f}"
+            f"{r['pixel_ratio'] or 0:>5.2f} {f(r['render_ms'], 6)}"
         )
     return "\n".join(lines)
 
