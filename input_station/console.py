@@ -105,7 +105,7 @@ def scene_geometry(renderer: Any) -> dict[str, Any]:
     object_body = {bid: name for name, bid in renderer.scene.object_body_ids.items()}
     rest = mujoco.MjData(m)
     mujoco.mj_kinematics(m, rest)
-    bodies = []
+    bodies: list[dict[str, Any]] = []
     for b in range(m.nbody):
         if m.body_rootid[b] == hand_root:
             part = "hand"

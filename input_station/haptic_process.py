@@ -249,9 +249,11 @@ class HapticProcess:
         self._scene_pub = session.declare_publisher(SCENE_KEY)
         q = self._queue
         for kind, key in enumerate((POSE_KEY, FORCE_KEY, LOOP_KEY)):
-            self._subs.append(
-                session.declare_subscriber(key, lambda s, k=kind: q.put((k, s.payload.to_bytes())))
-            )
+
+            def enqueue(sample: Any, k: int = kind) -> None:  # the callback only hands the bytes over
+                q.put((k, sample.payload.to_bytes()))
+
+            self._subs.append(session.declare_subscriber(key, enqueue))
         self.sync_world(force=True)
         self._thread = threading.Thread(target=self._observe, name="haptics-observer", daemon=True)
         self._thread.start()
