@@ -43,13 +43,30 @@ Outcome (:class:`GraspResult`, one entry per roll-out):
 
 A roll-out that diverges (MuJoCo warns and resets the data) keeps its last outputs for the remaining
 steps, natively and in the reference alike.
+
+Early stop (``GraspSimulator(..., early_stop=True)``, what the farm's workers use): a roll-out stops as soon
+as its outcome is decided, and its remaining sensor rows hold the last ones (as a diverged roll-out's do).
+Decided means, at a check every ``STOP_STRIDE`` steps from the start of the lift on (from there the hand
+is only commanded upwards, with the grip held): no part of the robot is within ``STOP_CLEARANCE`` of any
+task object or of the table, every task object rests (speed below ``REST_SPEED``, spin below
+``REST_SPIN``) with a face down (or, a cylinder, upright or lying), and the target is below the lift
+that would count. From then on nothing can touch the object or the table: the finger counts, contact
+onsets, the hand's position at first contact, the table and object forces and the contacts at the end
+are exactly those of the full roll-out, and success is exactly ``False`` (no finger holds the object at
+the end). Only the object's end pose (``lift``, ``displacement``, ``object_end``) is read at the stop
+instead of the end: a resting object still creeps on the soft contact, by at most tens of micrometres
+in what is left of a roll-out (measured; ``tests/test_early_stop.py`` compares early and full roll-outs
+on a recorded set), far from the 3 cm that decide a lift. A successful grasp is never stopped early: its
+outcome is read at the last step (held at the end of the hold), so it runs to the end. See
+:class:`StopRule`.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, fields
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, fields, replace
 
 import mujoco
 import mujoco.rollout
@@ -57,9 +74,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from common import frames
+from common.arm import LINKS as ARM_LINKS
 from common.arm import IkReport
 from common.cost import TABLE_FORCE_LIMIT
-from common.scene import FINGERS, TIMESTEP, Scene, build_scene
+from common.scene import FINGERS, OBJECTS, TABLE_GEOM, TIMESTEP, Scene, build_scene
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -75,6 +93,11 @@ LIFT_SUCCESS = 0.03
 # The scripted grasps do not touch the table at all; a goal driven 2 cm into it exceeds the limit (tests).
 THUMB = FINGERS.index("thumb")
 MAX_REACH = 5.0  # metres from the table centre: farther is not a grasp trajectory (and would diverge)
+STOP_STRIDE = 20  # physics steps (40 ms) between two early-stop checks
+STOP_CLEARANCE = 0.01  # metres every robot geom keeps from the objects and the table when a roll-out stops
+REST_SPEED = 1e-3  # m/s: a task object slower than this (and spinning slower than REST_SPIN) rests
+REST_SPIN = 1e-2  # rad/s
+REST_TILT = math.radians(10.0)  # a resting object's face (or a cylinder's axis) is this close to level
 
 
 @dataclass(frozen=True)
@@ -160,7 +183,9 @@ class Episode:
 
     Floating scene: the hand's actuator controls, the mocap position and quaternion. Arm scene: the hand's
     actuator controls and the seven joint servo controls (``control_spec`` = CTRL), with ``ik`` the
-    inverse kinematics' per-roll-out residuals.
+    inverse kinematics' per-roll-out residuals. ``lift_step`` is the first step of the lift (from there on
+    the hand is commanded only upwards and the grip is held; early stop checks from there), ``None`` when
+    unknown (no early stop).
     """
 
     initial_state: Array
@@ -168,6 +193,7 @@ class Episode:
     close_step: int
     control_spec: int = CONTROL_SPEC
     ik: IkReport | None = None
+    lift_step: int | None = None
 
     @property
     def nstep(self) -> int:
@@ -192,16 +218,18 @@ def build_episode(
     """
     traj = _check_trajectories(trajectories)
     b = traj.shape[0]
-    poses, grips, n_reach = commanded_poses(traj, dt, timing, float(scene.model.opt.timestep))
+    h = float(scene.model.opt.timestep)
+    poses, grips, n_reach = commanded_poses(traj, dt, timing, h)
+    lift = n_reach + lift_offset(timing or GraspTiming(), h)
     if scene.arm is not None:
-        return _arm_episode(scene, traj, poses, grips, n_reach, object_poses)
+        return replace(_arm_episode(scene, traj, poses, grips, n_reach, object_poses), lift_step=lift)
     control = np.empty((b, poses.shape[1], scene.nu + 7))
     control[:, :, : scene.nu] = scene.grip_to_ctrl(grips)[None]
     control[:, :, scene.nu : scene.nu + 3] = poses[:, :, :3]
     control[:, :, scene.nu + 3 :] = frames.euler_to_quat(poses[:, :, 3:6])
     objs = None if object_poses is None else _check_object_poses(object_poses, b)
     state0 = scene.initial_states(traj[:, 0, :], objs)
-    return Episode(initial_state=state0, control=control, close_step=n_reach)
+    return Episode(initial_state=state0, control=control, close_step=n_reach, lift_step=lift)
 
 
 def _arm_episode(
@@ -254,12 +282,93 @@ def commanded_poses(
     return poses, grips, n_reach
 
 
+class StopRule:
+    """When a roll-out's outcome is decided (module docstring, "Early stop"), for one scene.
+
+    Built once per scene: the robot's colliding geoms (the subtree the table and object force sensors
+    watch: the hand, or the arm with the hand), every task object's geom, free joint and kind, and the
+    table plane. :meth:`decided` reads an ``MjData`` whose state is the one after a step (it computes the
+    kinematics itself, which the next roll-out segment recomputes from the state anyway).
+    """
+
+    def __init__(self, scene: Scene) -> None:
+        m = scene.model
+        root = scene.hand_body_id if scene.arm is None else _body(m, ARM_LINKS[0])
+        self.scene = scene
+        colliding = (m.geom_contype != 0) | (m.geom_conaffinity != 0)
+        robot = [g for g in range(m.ngeom) if colliding[g] and _in_subtree(m, int(m.geom_bodyid[g]), root)]
+        self.robot_geoms = np.array(robot, dtype=np.int64)
+        objects = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{n}_geom") for n in scene.objects]
+        self.object_geoms = np.array(objects, dtype=np.int64)
+        self.object_dofs = np.array(
+            [int(m.jnt_dofadr[scene.object_joint_ids[n]]) for n in scene.objects], dtype=np.int64
+        )
+        self.object_qpos = np.array([int(scene.object_qpos_adrs[n]) for n in scene.objects], dtype=np.int64)
+        self.cylinders = np.array([OBJECTS[n].kind == "cylinder" for n in scene.objects])
+        self.table_geom = int(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, TABLE_GEOM))
+        self.robot_rbound = m.geom_rbound[self.robot_geoms].copy()
+        self.object_rbound = m.geom_rbound[self.object_geoms].copy()
+        self.target_z = scene.object_pos_adr + 2
+        forces = [np.arange(3) + scene.table_force_adr, np.arange(3) + scene.object_force_adr]
+        self.touch = np.concatenate([scene.finger_contact_adr, *forces])
+
+    def decided(self, d: mujoco.MjData, row: Array, start_z: float) -> bool:
+        """Whether nothing can touch the objects or the table any more, given the state in ``d`` after a
+        step of the lift, that step's sensor row ``row`` and the target's height at the first step."""
+        if np.any(row[self.touch] != 0.0):
+            return False  # touching now
+        if row[self.target_z] - start_z >= LIFT_SUCCESS - STOP_CLEARANCE:
+            return False  # up where a lift counts: it is held, or falling
+        qvel = d.qvel[self.object_dofs[:, None] + np.arange(6)]
+        if np.any(np.linalg.norm(qvel[:, :3], axis=1) >= REST_SPEED) or np.any(
+            np.linalg.norm(qvel[:, 3:], axis=1) >= REST_SPIN
+        ):
+            return False
+        if not self._level(d.qpos[self.object_qpos[:, None] + np.arange(3, 7)]):
+            return False
+        m = self.scene.model
+        mujoco.mj_kinematics(m, d)
+        return self._clear(m, d)
+
+    def _level(self, quats: Array) -> bool:
+        """Every object rests on a face: a box's axis (or a cylinder's, upright or lying) near vertical."""
+        w, x, y, z = quats.T  # world z in each object's frame: the last row of the rotation matrix
+        up = np.stack([2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)], axis=1)
+        face = np.abs(up).max(axis=1) >= math.cos(REST_TILT)
+        lying = np.abs(up[:, 2]) <= math.sin(REST_TILT)
+        return bool(np.all(face | (self.cylinders & lying)))
+
+    def _clear(self, m: mujoco.MjModel, d: mujoco.MjData) -> bool:
+        """Every robot geom at least ``STOP_CLEARANCE`` from every object geom and from the table plane
+        (bounding spheres first, the exact distance only where they overlap)."""
+        xr = d.geom_xpos[self.robot_geoms]
+        xo = d.geom_xpos[self.object_geoms]
+        gap = np.linalg.norm(xr[:, None, :] - xo[None, :, :], axis=-1)
+        gap -= self.robot_rbound[:, None] + self.object_rbound[None, :]
+        for i, j in zip(*np.nonzero(gap <= STOP_CLEARANCE), strict=True):
+            g, o = int(self.robot_geoms[i]), int(self.object_geoms[j])
+            if mujoco.mj_geomDistance(m, d, g, o, 2.0 * STOP_CLEARANCE, None) <= STOP_CLEARANCE:
+                return False
+        normal = d.geom_xmat[self.table_geom].reshape(3, 3)[:, 2]
+        height = (xr - d.geom_xpos[self.table_geom]) @ normal - self.robot_rbound
+        for i in np.nonzero(height <= STOP_CLEARANCE)[0]:
+            g = int(self.robot_geoms[i])
+            if mujoco.mj_geomDistance(m, d, g, self.table_geom, 2.0 * STOP_CLEARANCE, None) <= STOP_CLEARANCE:
+                return False
+        return True
+
+
 class GraspSimulator:
     """Runs batches of grasp roll-outs in one scene with a pool of ``nthread`` threads.
 
     Build it once and reuse it (a farm worker keeps one): the model, the per-thread ``MjData`` and the
     thread pool live as long as the simulator. Use as a context manager or call :meth:`close`. One
     simulator serves one caller at a time (its ``MjData`` are reused by every batch).
+
+    ``early_stop``: stop each roll-out once its outcome is decided (module docstring; :class:`StopRule`).
+    The roll-out then runs in segments, each continued from the full state and the solver's warm start
+    of the last, bit-identical to one native call until it stops. :attr:`steps` and :attr:`rollouts`
+    count the physics steps simulated and the roll-outs run since the simulator was built.
     """
 
     @classmethod
@@ -270,20 +379,28 @@ class GraspSimulator:
         object_poses: Mapping[str, ArrayLike] | None = None,
         objects: Sequence[str] | None = None,
         scene: str = "floating",
+        *,
+        early_stop: bool = False,
     ) -> GraspSimulator:
         """Build the scene (:func:`common.scene.build_scene`; ``scene`` is ``"floating"`` or ``"arm"``)
         and a simulator for it."""
-        return cls(build_scene(target, object_poses, objects, scene), nthread)
+        return cls(build_scene(target, object_poses, objects, scene), nthread, early_stop=early_stop)
 
-    def __init__(self, scene: Scene, nthread: int = 1) -> None:
+    def __init__(self, scene: Scene, nthread: int = 1, *, early_stop: bool = False) -> None:
         if not isinstance(nthread, int) or nthread < 1:
             raise ValueError(f"nthread must be a positive integer, got {nthread!r}")
         self.scene = scene
         self.nthread = nthread
+        self.early_stop = bool(early_stop)
+        self.steps = 0
+        self.rollouts = 0
         self._data = [mujoco.MjData(scene.model) for _ in range(nthread)]
         self._pool: mujoco.rollout.Rollout | None = mujoco.rollout.Rollout(
             nthread=nthread if nthread > 1 else 0
         )
+        self._rule: StopRule | None = None
+        self._lanes: list[mujoco.rollout.Rollout] = []
+        self._threads: ThreadPoolExecutor | None = None
 
     def __enter__(self) -> GraspSimulator:
         return self
@@ -296,6 +413,12 @@ class GraspSimulator:
         if self._pool is not None:
             self._pool.close()
             self._pool = None
+        for lane in self._lanes:
+            lane.close()
+        self._lanes = []
+        if self._threads is not None:
+            self._threads.shutdown()
+            self._threads = None
 
     def run(
         self,
@@ -310,15 +433,24 @@ class GraspSimulator:
         sensordata, _ = self.rollout(episode)
         return evaluate(self.scene, sensordata, episode.close_step, ik=episode.ik)
 
-    def rollout(self, episode: Episode, *, with_states: bool = False) -> tuple[Array, Array | None]:
+    def rollout(
+        self, episode: Episode, *, with_states: bool = False, early_stop: bool | None = None
+    ) -> tuple[Array, Array | None]:
         """The raw native roll-out: ``sensordata`` ``(B, nstep, nsensordata)`` and, if asked, the full
-        physics states ``(B, nstep, nstate)`` (large: only for tests and rendering)."""
+        physics states ``(B, nstep, nstate)`` (large: only for tests and rendering). ``early_stop``
+        (default: the simulator's) stops decided roll-outs, their remaining rows holding the last ones."""
         if self._pool is None:
             raise RuntimeError("this GraspSimulator is closed")
         m = self.scene.model
         b, n = episode.control.shape[:2]
         sensordata = np.empty((b, n, m.nsensordata))
         states = np.empty((b, n, self.scene.nstate)) if with_states else None
+        stop = self.early_stop if early_stop is None else early_stop
+        self.rollouts += b
+        if stop and episode.lift_step is not None and episode.lift_step < n:
+            self.steps += self._segmented(episode, sensordata, states)
+            return sensordata, states
+        self.steps += b * n
         self._pool.rollout(
             [m] * b,
             self._data,
@@ -332,6 +464,77 @@ class GraspSimulator:
             chunk_size=max(1, b // (self.nthread * 4)) if self.nthread > 1 else None,
         )
         return sensordata, states
+
+    # ------------------------------------------------------------------ early stop
+    def _segmented(self, episode: Episode, sensordata: Array, states: Array | None) -> int:
+        """Every roll-out of ``episode`` in segments with the early-stop checks, on ``nthread`` threads
+        (one ``MjData`` each); returns the physics steps simulated."""
+        if self._rule is None:
+            self._rule = StopRule(self.scene)
+            self._lanes = [mujoco.rollout.Rollout(nthread=0) for _ in range(self.nthread)]
+            if self.nthread > 1:
+                self._threads = ThreadPoolExecutor(self.nthread, thread_name_prefix="mmt-sim")
+        b = episode.control.shape[0]
+
+        def lane(k: int) -> int:
+            return sum(
+                self._segments(self._lanes[k], self._data[k], episode, r, sensordata, states)
+                for r in range(k, b, self.nthread)
+            )
+
+        if self._threads is None:
+            return lane(0)
+        return sum(self._threads.map(lane, range(min(self.nthread, b))))
+
+    def _segments(
+        self,
+        lane: mujoco.rollout.Rollout,
+        d: mujoco.MjData,
+        episode: Episode,
+        r: int,
+        sensordata: Array,
+        states: Array | None,
+    ) -> int:
+        """Roll-out ``r``: straight to the lift, then ``STOP_STRIDE`` steps at a time until it is decided
+        (or diverges, or ends). Each segment starts from the last one's full physics state and solver warm
+        start, as an uninterrupted native roll-out would step on. Returns the steps simulated."""
+        assert self._rule is not None and episode.lift_step is not None
+        m = self.scene.model
+        n = episode.control.shape[1]
+        full = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        state = episode.initial_state[r : r + 1]
+        warm: Array | None = None
+        start = 0
+        stop = max(episode.lift_step, 1)
+        while True:
+            lane.rollout(
+                [m],
+                [d],
+                np.ascontiguousarray(state),
+                episode.control[r : r + 1, start:stop],
+                control_spec=episode.control_spec,
+                skip_checks=True,
+                nstep=stop - start,
+                initial_warmstart=warm,
+                state=None if states is None else states[r : r + 1, start:stop],
+                sensordata=sensordata[r : r + 1, start:stop],
+            )
+            last = stop - 1
+            if stop >= n:
+                return n
+            diverged = bool(d.warning.number.any())
+            if diverged or (
+                last >= episode.lift_step - 1
+                and self._rule.decided(d, sensordata[r, last], float(sensordata[r, 0, self._rule.target_z]))
+            ):
+                sensordata[r, stop:] = sensordata[r, last]
+                if states is not None:
+                    states[r, stop:] = states[r, last]
+                return stop
+            state = np.empty((1, self.scene.nstate))
+            mujoco.mj_getState(m, d, state[0], full)
+            warm = d.qacc_warmstart[None].copy()
+            start, stop = stop, min(stop + STOP_STRIDE, n)
 
 
 def simulate_reference(
@@ -424,6 +627,21 @@ def evaluate(scene: Scene, sensordata: Array, close_step: int, *, ik: IkReport |
 
 
 # ---------------------------------------------------------------------------------------------- helpers
+def _body(m: mujoco.MjModel, name: str) -> int:
+    i = int(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name))
+    if i < 0:
+        raise RuntimeError(f"the scene has no body named {name!r}")
+    return i
+
+
+def _in_subtree(m: mujoco.MjModel, body: int, root: int) -> bool:
+    while body > 0:
+        if body == root:
+            return True
+        body = int(m.body_parentid[body])
+    return False
+
+
 def _grasp_profiles(timing: GraspTiming, h: float) -> tuple[Array, Array]:
     """Grip ``(M,)`` and lift offset ``(M,)`` for every physics step after the reach."""
     n_close = max(round(timing.close_duration / h), 1)
@@ -435,6 +653,11 @@ def _grasp_profiles(timing: GraspTiming, h: float) -> tuple[Array, Array]:
     rise = timing.lift_height * min_jerk(np.arange(1, n_lift + 1) / n_lift)
     lift = np.concatenate([np.zeros(n_close + n_hold), rise, np.full(n_settle, timing.lift_height)])
     return grip, lift
+
+
+def lift_offset(timing: GraspTiming, h: float) -> int:
+    """Physics steps from the end of the reach to the first step of the lift (closing and holding)."""
+    return max(round(timing.close_duration / h), 1) + round(timing.hold_duration / h)
 
 
 def min_jerk(s: ArrayLike) -> Array:

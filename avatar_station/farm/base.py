@@ -217,10 +217,11 @@ def merge_results(parts: Sequence[Mapping[str, np.ndarray]]) -> GraspResult:
 
 def build_simulator(target: str, kind: str, nthread: int = 1, target_only: bool = True) -> GraspSimulator:
     """A simulator for ``target`` in a scene of ``kind`` (``SCENE_KINDS``), holding only the target if
-    ``target_only``."""
+    ``target_only``. Its roll-outs stop once their outcome is decided (``common.sim``, "Early stop"): the
+    results the farm returns are those of the full roll-outs but for the creep of a resting object."""
     SCENE_KINDS.check(kind)  # UnknownName (a ValueError) listing the known kinds
     objects = [target] if target_only else None
-    return GraspSimulator.build(target, nthread=nthread, objects=objects, scene=kind)
+    return GraspSimulator.build(target, nthread=nthread, objects=objects, scene=kind, early_stop=True)
 
 
 class SimulatorCache:
