@@ -329,6 +329,7 @@ class IkReport:
     grasp_error: Array
 
 
+START_CACHE = 64  # first-pose configurations an ArmModel keeps
 REACH_MARGIN = 0.005  # metres short of the fully stretched elbow (a singular pose) the IK aims at
 IK_TOLERANCE = 0.005  # metres: a larger residual means the pose is out of reach (or beyond the limits)
 IK_ROT_TOLERANCE = 0.05  # radians
@@ -341,13 +342,18 @@ def solve_ik(
     seed: ArrayLike,
     rest: ArrayLike | None = None,
     settings: IkSettings | None = None,
+    *,
+    start: ArrayLike | None = None,
 ) -> IkSolution:
     """Joint trajectories for tool-pose trajectories ``(B, n, 6)`` sampled every ``dt`` seconds.
 
     ``seed`` ``(7,)`` or ``(B, 7)`` is where the search for the first pose starts; ``rest`` ``(7,)`` the
     posture the redundancy is pulled towards (default: ``seed``). Out-of-reach poses give the nearest
     configuration, never an exception; the first sample is the arm's starting configuration and is not
-    speed-limited.
+    speed-limited. ``start`` ``(B, 7)``: the first pose's configuration already found from the same
+    seed, rest and settings (:func:`start_configuration`), which skips that search (up to
+    ``start_iterations`` steps: most of the work when the other samples are few or many roll-outs share
+    the start).
     """
     cfg = settings or IkSettings()
     target = np.asarray(poses, dtype=float)
@@ -364,9 +370,10 @@ def solve_ik(
     q0 = np.broadcast_to(np.asarray(seed, dtype=float), (b, NDOF))
     q_rest = q0[0] if rest is None else np.asarray(rest, dtype=float)
     lo, hi = kin.lower + cfg.margin, kin.upper - cfg.margin
-    q = np.clip(q0, lo, hi)
-    q = _iterate(kin, q, p_tgt[:, 0], r_tgt[:, 0], q_rest, lo, hi, cfg, cfg.start_iterations, tol=1e-10)
-    q = _iterate(kin, q, p_tgt[:, 0], r_tgt[:, 0], q_rest, lo, hi, cfg, cfg.final_iterations, null=False)
+    if start is None:
+        q = _start(kin, p_tgt[:, 0], r_tgt[:, 0], q0, q_rest, cfg)
+    else:
+        q = np.array(np.broadcast_to(np.asarray(start, dtype=float), (b, NDOF)))
     # sweep: every sweep_stride-th sample, warm-started from the one before
     knots = np.unique(np.concatenate([np.arange(0, n, cfg.sweep_stride), [n - 1]]))
     swept = np.empty((b, knots.size, NDOF))
@@ -397,6 +404,34 @@ def solve_ik(
         rotation_error=rotation_error(r_tgt, r),
         joint_margin=margin,
     )
+
+
+def start_configuration(
+    kin: ArmKinematics,
+    poses: ArrayLike,
+    seed: ArrayLike,
+    rest: ArrayLike | None = None,
+    settings: IkSettings | None = None,
+) -> Array:
+    """The configurations ``(B, 7)`` :func:`solve_ik` starts trajectories whose first poses are ``poses``
+    ``(B, 6)`` from (its search from ``seed``, pulled towards ``rest``)."""
+    cfg = settings or IkSettings()
+    target = np.asarray(poses, dtype=float)
+    if target.ndim != 2 or target.shape[-1] != 6 or not np.all(np.isfinite(target)):
+        raise ValueError(f"poses must be finite with shape (B, 6), got {target.shape}")
+    r_tgt = frames.euler_to_matrix(target[:, 3:6])
+    p_tgt = kin.into_reach(target[:, :3], r_tgt, cfg.margin)
+    q0 = np.broadcast_to(np.asarray(seed, dtype=float), (target.shape[0], NDOF))
+    return _start(kin, p_tgt, r_tgt, q0, q0[0] if rest is None else np.asarray(rest, dtype=float), cfg)
+
+
+def _start(kin: ArmKinematics, p_tgt: Array, r_tgt: Array, q0: Array, rest: Array, cfg: IkSettings) -> Array:
+    """The first pose's search: up to ``start_iterations`` steps with the posture pull (stopping once
+    every row is within 1e-10), then ``final_iterations`` without it."""
+    lo, hi = kin.lower + cfg.margin, kin.upper - cfg.margin
+    q = np.clip(q0, lo, hi)
+    q = _iterate(kin, q, p_tgt, r_tgt, rest, lo, hi, cfg, cfg.start_iterations, tol=1e-10)
+    return _iterate(kin, q, p_tgt, r_tgt, rest, lo, hi, cfg, cfg.final_iterations, null=False)
 
 
 def _iterate(
@@ -491,6 +526,7 @@ class ArmModel:
     kv: Array
     home: Array
     settings: IkSettings = field(default_factory=IkSettings)
+    _starts: dict[bytes, Array] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @classmethod
     def from_model(cls, model: mujoco.MjModel, kinematics: ArmKinematics, home: ArrayLike) -> ArmModel:
@@ -507,8 +543,48 @@ class ArmModel:
         )
 
     def solve(self, poses: ArrayLike, dt: float) -> IkSolution:
-        """:func:`solve_ik` from ``home`` for tool-pose trajectories ``(B, n, 6)``."""
-        return solve_ik(self.kinematics, poses, dt, self.home, self.home, self.settings)
+        """:func:`solve_ik` from ``home`` for tool-pose trajectories ``(B, n, 6)``, bit for bit, with less
+        work where roll-outs share it.
+
+        Identical trajectories (the check's draws of one policy, one trajectory against many object
+        poses) are solved once: every step of the solver works row by row, and the one batch-wide
+        test (the first pose's search stops when every row has converged) sees the same rows. When every
+        roll-out starts at the same pose (the hand's pose now, as a decoded DMP does), the first pose's
+        configuration is searched once per pose and kept (up to ``START_CACHE`` poses).
+        """
+        target = np.asarray(poses, dtype=float)
+        if target.ndim != 3 or target.shape[0] < 1 or target.shape[1] < 1:
+            return solve_ik(self.kinematics, target, dt, self.home, self.home, self.settings)
+        groups: dict[bytes, int] = {}  # each distinct trajectory → its index among the distinct ones
+        index = np.array([groups.setdefault(r.tobytes(), len(groups)) for r in target], dtype=np.int64)
+        firsts = np.unique(index, return_index=True)[1]  # the first row of each
+        unique = target[firsts] if len(groups) < len(index) else target
+        solution = solve_ik(
+            self.kinematics, unique, dt, self.home, self.home, self.settings, start=self._start(unique)
+        )
+        if unique is target:
+            return solution
+        return IkSolution(
+            q=solution.q[index],
+            position_error=solution.position_error[index],
+            rotation_error=solution.rotation_error[index],
+            joint_margin=solution.joint_margin[index],
+        )
+
+    def _start(self, poses: Array) -> Array | None:
+        """The shared first pose's configuration (searched once, then kept), ``None`` if the roll-outs
+        start at different poses or the poses are not valid (``solve_ik`` then says why)."""
+        first = poses[:, 0]
+        if first.shape[-1] != 6 or not np.all(first == first[0]) or not np.all(np.isfinite(first[0])):
+            return None
+        key = first[0].tobytes()
+        q = self._starts.get(key)
+        if q is None:
+            q = start_configuration(self.kinematics, first[:1], self.home, self.home, self.settings)[0]
+            if len(self._starts) >= START_CACHE:
+                self._starts.pop(next(iter(self._starts)))
+            self._starts[key] = q
+        return q
 
     def track(self, path: ArrayLike, step: float, stride: int = 1) -> tuple[Array, IkSolution, IntArray]:
         """Joint positions ``(B, n, 7)`` for a tool-pose path ``(B, n, 6)`` sampled every ``step``
