@@ -19,6 +19,7 @@ Errors (all raised to the caller of :meth:`Evaluator.evaluate`):
 from __future__ import annotations
 
 import math
+import os
 import random
 import traceback
 from collections.abc import Mapping, Sequence
@@ -36,6 +37,7 @@ Array = NDArray[np.float64]
 RESULT_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(GraspResult))
 ErrorReport = tuple[bool, str, str, str]
 """A worker's error: ``(is ValueError, type name, message, remote traceback)``."""
+EARLY_STOP_ENV = "MMT_FARM_EARLY_STOP"
 
 
 class FarmError(RuntimeError):
@@ -218,10 +220,13 @@ def merge_results(parts: Sequence[Mapping[str, np.ndarray]]) -> GraspResult:
 def build_simulator(target: str, kind: str, nthread: int = 1, target_only: bool = True) -> GraspSimulator:
     """A simulator for ``target`` in a scene of ``kind`` (``SCENE_KINDS``), holding only the target if
     ``target_only``. Its roll-outs stop once their outcome is decided (``common.sim``, "Early stop"): the
-    results the farm returns are those of the full roll-outs but for the creep of a resting object."""
+    results the farm returns are those of the full roll-outs but for the creep of a resting object.
+    ``MMT_FARM_EARLY_STOP=0`` in the environment of the process that starts the farm (its workers inherit
+    it) runs every roll-out to its end: what ``bench/sim.py`` times early stop against."""
     SCENE_KINDS.check(kind)  # UnknownName (a ValueError) listing the known kinds
     objects = [target] if target_only else None
-    return GraspSimulator.build(target, nthread=nthread, objects=objects, scene=kind, early_stop=True)
+    early = os.environ.get(EARLY_STOP_ENV, "1") != "0"
+    return GraspSimulator.build(target, nthread=nthread, objects=objects, scene=kind, early_stop=early)
 
 
 class SimulatorCache:
