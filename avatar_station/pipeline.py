@@ -5,9 +5,12 @@
 1. **Perceive** (:meth:`~Pipeline._perceive`): the robot interface reports where the object is now
    (``planning``). The perceived pose (and, in simulation, the true one) is stored before anything uses
    it, so a restarted avatar plans against the same world.
-2. **Decode and check** (:meth:`~Pipeline._grasp_setup`, :meth:`~Pipeline._plan`): the DMP is rolled out
-   from the hand's pose with its goal moved with the object and simulated on the farm (``simulating``:
-   update 0 of the learning loop).
+2. **Decode and check** (:meth:`~Pipeline._first_check`, :meth:`~Pipeline._grasp_setup`,
+   :meth:`~Pipeline._plan`): the DMP is rolled out from the hand's pose with its goal moved with the
+   object. The first check answers at once (a ``first_check`` event, timed ``first_check_at``): that one
+   roll-out on the farm with the object where it is perceived and the safety envelope's verdict on it,
+   before anything else runs. Then the learning loop's update 0 checks it as learning judges a plan
+   (``simulating``).
 3. **Learn** if that fails (``learning``, still :meth:`~Pipeline._plan`): the learning loop on the farm
    in the attempt's world; every update is checkpointed and published. The plan is recorded as the job's
    next attempt (:meth:`~Pipeline._record_plan`).
@@ -52,6 +55,7 @@ from common.records import (
     DeploymentFailed,
     DeploymentOutcome,
     FarmView,
+    FirstCheck,
     LearningUpdate,
     Record,
     Resumed,
@@ -202,6 +206,7 @@ class Pipeline:
         starts, so a job interrupted anywhere resumes from the store."""
         job = self._load(rec.job_id)
         rec = self._perceive(rec, job)
+        rec = self._first_check(rec, job)
         setup = self._grasp_setup(rec, job)
         attempts = list(rec.summary.attempts)
         max_attempts = min(job.request.task.max_attempts, self.settings.max_attempts)
@@ -265,8 +270,8 @@ class Pipeline:
         return _Job(job_id, request, request.dmp.to_dmp(), request.grasp.to_sim())
 
     def _perceive(self, rec: JobRecord, job: _Job) -> JobRecord:
-        """Perceive: where the object and the hand are now, and whether the decoded DMP alone would grasp
-        (a dry run, where the robot can do one); stored (``planning``) before anything uses it."""
+        """Perceive: where the object and the hand are now; stored (``planning``) before anything uses
+        it."""
         # The (simulated) world's part of the job happens again on a resumed job: it is deterministic,
         # and a restarted avatar's world must be the one the job was planned against.
         request, received = job.request, job.received
@@ -277,13 +282,7 @@ class Pipeline:
         true_pose = getattr(self.robot, "true_pose", None)  # an oracle: the no-oracle work removes it
         true = true_pose(job.target) if callable(true_pose) else None
         hand = self.robot.hand_pose()
-        start, goal = received.retarget(request.object_pose, perceived, start=hand)
-        decoded = replace(received, start=start, goal=goal)
-        _, reach = decoded.rollout()
-        dry_run = getattr(self.robot, "dry_run", None)
-        dmp_only = None
-        if callable(dry_run):
-            dmp_only = bool(dry_run(reach, decoded.dt, job.timing, job.target).success)
+        _, goal = received.retarget(request.object_pose, perceived, start=hand)
         now = self.clock()
         return self._change(
             rec.job_id,
@@ -292,9 +291,42 @@ class Pipeline:
             true_pose=None if true is None else _floats(true),
             hand_start=_floats(hand),
             decoded_goal=_floats(goal),
-            dmp_only_success=dmp_only,
             timings=self._timings(rec, planning_at=now),
         )
+
+    def _first_check(self, rec: JobRecord, job: _Job) -> JobRecord:
+        """The first check, announced at once (``first_check``): the DMP decoded from the stored
+        perception, one roll-out on the farm at the perceived pose and the envelope. Then the simulated
+        robot's own verdict on the DMP alone (``dmp_only_success``, a dry run only a simulation has).
+        Skipped on a resumed job that has it already."""
+        s = rec.summary
+        if s.first_check is not None or s.perceived_pose is None or s.hand_start is None:
+            return rec
+        perceived = np.asarray(s.perceived_pose)
+        received = job.received
+        start, goal = received.retarget(job.request.object_pose, perceived, start=np.asarray(s.hand_start))
+        decoded = replace(received, start=start, goal=goal)
+        _, reach = decoded.rollout()
+        result = self._farm.evaluate(job.target, reach[None], decoded.dt, job.timing, perceived[None])
+        safety = check_deployment(reach, decoded.dt, job.timing)
+        check = FirstCheck(
+            success=bool(result.success[0]),
+            fingers=int(result.fingers[0]),
+            deployable=safety.ok,
+            reason=safety.reason or None,
+        )
+        rec = self._change(
+            rec.job_id,
+            kind="first_check",
+            event=check,
+            first_check=check,
+            timings=self._timings(rec, first_check_at=self.clock()),
+        )
+        dry_run = getattr(self.robot, "dry_run", None)
+        if not callable(dry_run):
+            return rec
+        dmp_only = bool(dry_run(reach, decoded.dt, job.timing, job.target).success)
+        return self.store.update(rec.job_id, dmp_only_success=dmp_only)
 
     def _grasp_setup(self, rec: JobRecord, job: _Job) -> GraspSetup:
         """What decoding the DMP needs, from the stored perception: the hand's start, the object's pose at

@@ -77,6 +77,7 @@ class Timings(Record):
 
     received_at: float | None = None
     planning_at: float | None = None
+    first_check_at: float | None = None
     plan_ready_at: float | None = None
     deployed_at: float | None = None
     finished_at: float | None = None
@@ -107,6 +108,17 @@ class DeploymentOutcome(Record):
     fingers: int
     lift: float
     max_table_force: float
+
+
+class FirstCheck(Record):
+    """The first simulation check of a job, announced at once (``kind = "first_check"``): the decoded
+    DMP's one roll-out on the farm with the object at the perceived pose, and the safety envelope's
+    verdict on its commanded motion (``reason`` names what it breaks)."""
+
+    success: bool
+    fingers: int
+    deployable: bool
+    reason: str | None = None
 
 
 class Attempt(Record):
@@ -186,6 +198,7 @@ class JobSummary(Record):
     """Whether the decoded DMP alone grasps on the robot (a dry run, when the robot can do one)."""
     ik_grasp_error: float | None = None
     """The arm's inverse-kinematics residual at the grasp (m), when the job failed as out of reach."""
+    first_check: FirstCheck | None = None
     # Learning, summed over attempts.
     attempt: int | None = None
     """The attempt now learning."""
@@ -224,7 +237,8 @@ class JobView(BaseModel):
 class EventView(BaseModel):
     """One entry of a job's history: the state it left the job in, and what happened (``data``: a
     :class:`LearningUpdate` for ``update``, :class:`Resumed` for ``resumed``, :class:`DeploymentFailed`
-    for ``deployment_failed``, the changed summary fields for ``state``)."""
+    for ``deployment_failed``, :class:`FirstCheck` for ``first_check``, the changed summary fields for
+    ``state``)."""
 
     seq: int
     t: float
@@ -237,6 +251,7 @@ EVENT_DATA: dict[str, type[Record]] = {
     "update": LearningUpdate,
     "resumed": Resumed,
     "deployment_failed": DeploymentFailed,
+    "first_check": FirstCheck,
 }
 """The model of each event kind's data (``state`` events carry changed summary fields)."""
 
