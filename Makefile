@@ -43,6 +43,7 @@ bench: $(STAMP)
 	$(PY) -m pip install -q -e '.[test,bench]'
 	$(PY) bench/dmp.py
 	$(PY) bench/sim.py
+	$(PY) bench/adapt.py
 	$(PY) bench/farm.py
 	$(PY) bench/netem.py
 	$(PY) bench/haptics.py
