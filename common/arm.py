@@ -219,8 +219,8 @@ class ArmKinematics:
         frame, about the tool point)."""
         p, r, origins, axes = self._chain(np.asarray(q, dtype=float))
         jac = np.empty((*p.shape[:-1], 6, NDOF))
-        jac[..., :3, :] = np.swapaxes(_cross(axes, p[..., None, :] - origins), -1, -2)
-        jac[..., 3:, :] = np.swapaxes(axes, -1, -2)
+        jac[..., :3, :] = _cross(axes, p[..., None, :] - origins).swapaxes(-1, -2)
+        jac[..., 3:, :] = axes.swapaxes(-1, -2)
         return p, r, jac
 
     def pose(self, q: ArrayLike) -> Array:
@@ -457,8 +457,8 @@ def _iterate(
         p, r, jac = kin.jacobian(q)
         err = np.empty((q.shape[0], 6))
         err[:, :3] = p_tgt - p
-        rel = r_tgt @ np.swapaxes(r, -1, -2)
-        err[:, 3:] = 0.5 * _vee(rel - np.swapaxes(rel, -1, -2))  # sin(angle) · axis
+        rel = r_tgt @ r.swapaxes(-1, -2)
+        err[:, 3:] = 0.5 * _vee(rel - rel.swapaxes(-1, -2))  # sin(angle) · axis
         err *= weights
         if tol > 0.0 and np.abs(err).max() < tol:
             break
@@ -481,7 +481,7 @@ def _dls(jac: Array, err: Array, z: Array, damping: float) -> Array:
     """``Δq = z + Jᵀ(JJᵀ + λ²I)⁻¹(e − J z)`` for every row: the error ``e`` removed in the least-squares
     sense, the posture step ``z`` kept where it does not disturb the tool."""
     rhs = err - np.einsum("mij,mj->mi", jac, z)
-    jjt = jac @ np.swapaxes(jac, -1, -2) + (damping**2) * np.eye(6)
+    jjt = jac @ jac.swapaxes(-1, -2) + (damping**2) * _EYE6
     y = np.linalg.solve(jjt, rhs[..., None])[..., 0]
     return z + np.einsum("mji,mj->mi", jac, y)
 
@@ -695,16 +695,18 @@ def _find(model: mujoco.MjModel, kind: mujoco.mjtObj, name: str) -> int:
 
 
 def _cross(a: Array, b: Array) -> Array:
-    """``a × b`` along the last axis (``np.cross`` is several times slower on small arrays)."""
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
-    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
-    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-    return out
+    """``a × b`` along the last axis (``np.cross`` is several times slower on small arrays): component
+    ``k`` is ``a[k+1] b[k+2] − a[k+2] b[k+1]``, all three in one pass."""
+    return a[..., _NEXT] * b[..., _AFTER] - a[..., _AFTER] * b[..., _NEXT]
+
+
+_NEXT, _AFTER = np.array([1, 2, 0]), np.array([2, 0, 1])
+_VEE_ROWS, _VEE_COLS = np.array([2, 0, 1]), np.array([1, 2, 0])
+_EYE6 = np.eye(6)
 
 
 def _vee(m: Array) -> Array:
-    return np.stack([m[..., 2, 1], m[..., 0, 2], m[..., 1, 0]], axis=-1)
+    return m[..., _VEE_ROWS, _VEE_COLS]  # (m[2, 1], m[0, 2], m[1, 0])
 
 
 def _quat_to_matrix(q: Sequence[float]) -> Array:
