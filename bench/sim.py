@@ -7,7 +7,8 @@ The batch is what learning sends: the scripted box demonstration decoded for a p
 in eight directions (the object stands where it truly is), each the noise-free roll-out and one with the
 goal explored by 4 cm as a learner does: 16 four-second roll-outs (2 s reach, close, hold, lift, hold), a
 mix of grasps and misses. Rows, all on that batch, taking turns repeat by repeat (so a change in the
-machine's load hits them alike), medians of ``--repeats`` turns after a warm-up turn:
+machine's load hits them alike), each the best of ``--repeats`` turns after a warm-up turn (on a shared
+machine the least disturbed turn is the closest to what the code does; the median is in the JSON):
 
 - ``limit``: the physics limit, ``mujoco.rollout`` replaying the batch's precomputed controls with the
   sensors switched off (``mjDSBL_SENSOR``): no inverse kinematics, no episode building, no sensors, no cost,
@@ -183,7 +184,8 @@ def table(kind: str, repeats: int) -> tuple[list[dict[str, Any]], list[str]]:
             if turn == 0:
                 steps = (early.steps, early.rollouts)
         simulated = (early.steps - steps[0]) / ((early.rollouts - steps[1]) * episode.nstep)
-    rate = {name: n / statistics.median(samples[name]) for name, (_, n, _) in runs.items()}
+    rate = {name: n / min(samples[name]) for name, (_, n, _) in runs.items()}
+    median = {name: n / statistics.median(samples[name]) for name, (_, n, _) in runs.items()}
     per_core = {name: rate[name] / runs[name][2] for name in runs}
     rows = []
     for name in runs:
@@ -196,6 +198,7 @@ def table(kind: str, repeats: int) -> tuple[list[dict[str, Any]], list[str]]:
                 "batch": runs[name][1],
                 "cores": cores,
                 "rollouts_per_s": round(rate[name], 3),
+                "median_rollouts_per_s": round(median[name], 3),
                 "per_core": round(per_core[name], 3),
                 "limit_ratio": round(per_core[name] / per_core["limit" if cores == 1 else "limit 2t"], 3),
                 "speedup_vs_full": round(rate[name] / rate[base], 3),
@@ -246,14 +249,14 @@ def profile(kind: str) -> tuple[list[dict[str, Any]], list[str]]:
         np.repeat(batch.objects[:1], 4, axis=0),
     )
     build_episode(scene, *one)  # warm-up (and the arm's first-pose search, kept afterwards)
-    prep_one = _median(lambda: build_episode(scene, *one), 3)
-    prep_four = _median(lambda: build_episode(scene, *four), 3) / 4
+    prep_one = _best(lambda: build_episode(scene, *one), 3)
+    prep_four = _best(lambda: build_episode(scene, *four), 3) / 4
     episode = build_episode(scene, *one)
     with GraspSimulator(scene) as sim:
         sim.rollout(episode)
-        native = _median(lambda: sim.rollout(episode), 3)
+        native = _best(lambda: sim.rollout(episode), 3)
         sensordata, _ = sim.rollout(episode)
-    python = _median(lambda: evaluate(scene, sensordata, episode.close_step, ik=episode.ik), 5)
+    python = _best(lambda: evaluate(scene, sensordata, episode.close_step, ik=episode.ik), 5)
     m = scene.model
     d = mujoco.MjData(m)
     mujoco.mj_setState(m, d, episode.initial_state[0], mujoco.mjtState.mjSTATE_FULLPHYSICS)
@@ -269,7 +272,7 @@ def profile(kind: str) -> tuple[list[dict[str, Any]], list[str]]:
     share["other physics"] = 1.0 - sum(share.values())
     ik = 0.0
     if scene.arm is not None:
-        ik = _median(lambda: _track(scene, one), 3)
+        ik = _best(lambda: _track(scene, one), 3)
     parts = {name: s * native for name, s in share.items()}
     parts["IK (batch of 1)"] = ik
     parts["control (episode)"] = prep_one - ik
@@ -310,13 +313,14 @@ def _wiggle(b: int) -> np.ndarray:
     return np.random.default_rng(1).normal(0.0, 0.002, (b, 1, 6)) * ramp
 
 
-def _median(fn: Callable[[], object], repeats: int) -> float:
+def _best(fn: Callable[[], object], repeats: int) -> float:
+    """The best of ``repeats`` timings of ``fn`` (seconds; the least disturbed by other work)."""
     samples = []
     for _ in range(repeats):
         started = time.perf_counter()
         fn()
         samples.append(time.perf_counter() - started)
-    return statistics.median(samples)
+    return min(samples)
 
 
 def main() -> None:
