@@ -32,27 +32,34 @@ import json
 import math
 import os
 import statistics
+import sys
 import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+ROOT = Path(__file__).resolve().parents[1]
+# bench/netem.py is named like the netem package, and as a script this folder comes first on sys.path:
+# put the repository root there instead so that ``import netem`` finds the package.
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != ROOT / "bench"]
+sys.path.insert(0, str(ROOT))
 
-from avatar_station.config import FarmSettings, PipelineSettings, WorldSettings
-from avatar_station.experiments.runner import Runner
-from avatar_station.experiments.sweeps import RunSpec
-from avatar_station.farm import FarmConfig, ProcessFarm
-from avatar_station.pipeline import Pipeline
-from avatar_station.robot import SimulatedRobot
-from avatar_station.store import JobStore
-from common import codec
-from common.messages import TaskSettings
-from common.operator import scripted_demo
-from common.scene import OBJECTS
-from input_station.demos import encode_job
-from netem.scenario import load_scenario
+import numpy as np  # noqa: E402
+
+from avatar_station.config import FarmSettings, PipelineSettings, WorldSettings  # noqa: E402
+from avatar_station.experiments.runner import Runner  # noqa: E402
+from avatar_station.experiments.sweeps import RunSpec  # noqa: E402
+from avatar_station.farm import FarmConfig, ProcessFarm  # noqa: E402
+from avatar_station.pipeline import Pipeline  # noqa: E402
+from avatar_station.robot import SimulatedRobot  # noqa: E402
+from avatar_station.store import JobStore  # noqa: E402
+from common import codec  # noqa: E402
+from common.messages import TaskSettings  # noqa: E402
+from common.operator import scripted_demo  # noqa: E402
+from common.scene import OBJECTS  # noqa: E402
+from input_station.demos import encode_job  # noqa: E402
+from netem.scenario import load_scenario  # noqa: E402
 
 SCENE = "arm"
 DELAY_SCENARIO = "moon"

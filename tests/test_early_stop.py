@@ -251,3 +251,45 @@ def test_early_stop_on_recorded_learning_runs() -> None:
     for case in cases:
         full, early, _, _ = _compare(case)
         _same_decisions(full, early)
+
+
+@pytest.mark.parametrize("kind", ["floating", "arm"])
+@pytest.mark.parametrize("obstacle", ["box", "table"])
+def test_the_rule_waits_while_any_part_of_the_robot_is_near(kind: str, obstacle: str) -> None:
+    """The clearance itself: the hand held still with its finger row over the resting box (or beside it,
+    over the table) is not decided while any robot geom is within ``STOP_CLEARANCE`` of the box (or the
+    table), and is once it is farther (nothing touches at any height tried; the box rests level)."""
+    import mujoco
+
+    from common.sim import STOP_CLEARANCE, StopRule
+
+    scene = build_scene("box", objects=["box"], scene=kind)
+    rule = StopRule(scene)
+    m = scene.model
+    d = mujoco.MjData(m)
+    box = scene.target_pose
+    geoms = {n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in ("box_geom", "table")}
+
+    def verdict(height: float) -> tuple[dict[str, float], bool]:
+        hand = box.copy()
+        hand[1] -= 0.065  # the finger row (hand y = +0.065) over the box's centre line
+        if obstacle == "table":
+            hand[0] += 0.15  # beside the box: only the table below
+        hand[2] = height
+        mujoco.mj_setState(m, d, scene.initial_state(hand, box), mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        mujoco.mj_forward(m, d)
+        gaps = {
+            n: min(mujoco.mj_geomDistance(m, d, int(g), o, 1.0, None) for g in rule.robot_geoms)
+            for n, o in geoms.items()
+        }
+        return gaps, rule.decided(d, d.sensordata.copy(), float(box[2]))
+
+    seen = {True: 0, False: 0}
+    for height in np.linspace(0.0, 0.12, 121):
+        gaps, decided = verdict(float(height))
+        if min(gaps.values()) <= 0.0:
+            continue  # touching: the sensors say so already
+        near = min(gaps.values()) <= STOP_CLEARANCE
+        assert decided is not near, (height, gaps)
+        seen[near] += 1
+    assert seen[True] >= 3 and seen[False] >= 3  # both sides of the clearance were tried
