@@ -165,17 +165,19 @@ def first_check(repeats: int) -> dict[str, Any]:
                 s = rec.summary
                 received = request.dmp.to_dmp()
                 started = time.perf_counter()
-                start, goal = received.retarget(pose, np.asarray(s["perceived_pose"]), start=s["hand_start"])
+                assert s.perceived_pose is not None and s.hand_start is not None
+                perceived = np.asarray(s.perceived_pose)
+                start, goal = received.retarget(pose, perceived, start=np.asarray(s.hand_start))
                 decoded = replace(received, start=start, goal=goal)
                 reach = decoded.rollout()[1]
                 decode = time.perf_counter() - started
                 timing = request.grasp.to_sim()
-                perceived = np.asarray(s["perceived_pose"])[None]
                 started = time.perf_counter()
-                farm.evaluate("cylinder", reach[None], decoded.dt, timing, perceived)
+                farm.evaluate("cylinder", reach[None], decoded.dt, timing, perceived[None])
                 rollout = time.perf_counter() - started
                 if i:  # job 0 warms the farm's scenes up
-                    checks.append(s["timings"]["first_check_at"] - s["timings"]["received_at"])
+                    assert s.timings.first_check_at is not None
+                    checks.append(s.timings.first_check_at - rec.received_at)
                     rollouts.append(rollout)
                     decodes.append(decode)
         finally:
