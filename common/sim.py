@@ -287,8 +287,8 @@ class StopRule:
 
     Built once per scene: the robot's colliding geoms (the subtree the table and object force sensors
     watch: the hand, or the arm with the hand), every task object's geom, free joint and kind, and the
-    table plane. :meth:`decided` reads an ``MjData`` whose state is the one after a step (it computes the
-    kinematics itself, which the next roll-out segment recomputes from the state anyway).
+    table plane. :meth:`decided` reads an ``MjData`` whose state is the one after a step (and computes its
+    kinematics: the simulator hands it a copy of the roll-out's state, never the roll-out's own data).
     """
 
     def __init__(self, scene: Scene) -> None:
@@ -400,6 +400,7 @@ class GraspSimulator:
         )
         self._rule: StopRule | None = None
         self._lanes: list[mujoco.rollout.Rollout] = []
+        self._scratch: list[mujoco.MjData] = []
         self._threads: ThreadPoolExecutor | None = None
 
     def __enter__(self) -> GraspSimulator:
@@ -472,15 +473,13 @@ class GraspSimulator:
         if self._rule is None:
             self._rule = StopRule(self.scene)
             self._lanes = [mujoco.rollout.Rollout(nthread=0) for _ in range(self.nthread)]
+            self._scratch = [mujoco.MjData(self.scene.model) for _ in range(self.nthread)]
             if self.nthread > 1:
                 self._threads = ThreadPoolExecutor(self.nthread, thread_name_prefix="mmt-sim")
         b = episode.control.shape[0]
 
         def lane(k: int) -> int:
-            return sum(
-                self._segments(self._lanes[k], self._data[k], episode, r, sensordata, states)
-                for r in range(k, b, self.nthread)
-            )
+            return sum(self._segments(k, episode, r, sensordata, states) for r in range(k, b, self.nthread))
 
         if self._threads is None:
             return lane(0)
@@ -488,20 +487,21 @@ class GraspSimulator:
 
     def _segments(
         self,
-        lane: mujoco.rollout.Rollout,
-        d: mujoco.MjData,
+        k: int,
         episode: Episode,
         r: int,
         sensordata: Array,
         states: Array | None,
     ) -> int:
-        """Roll-out ``r``: straight to the lift, then ``STOP_STRIDE`` steps at a time until it is decided
+        """Roll-out ``r`` on lane ``k`` (its thread's roll-out runner, ``MjData`` and scratch data for the
+        checks): straight to the lift, then ``STOP_STRIDE`` steps at a time until it is decided
         (or diverges, or ends). Each segment starts from the last one's full physics state and solver warm
         start, as an uninterrupted native roll-out would step on. Returns the steps simulated."""
         assert self._rule is not None and episode.lift_step is not None
         m = self.scene.model
         n = episode.control.shape[1]
         full = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        lane, d, scratch = self._lanes[k], self._data[k], self._scratch[k]
         state = episode.initial_state[r : r + 1]
         warm: Array | None = None
         start = 0
@@ -522,18 +522,19 @@ class GraspSimulator:
             last = stop - 1
             if stop >= n:
                 return n
-            diverged = bool(d.warning.number.any())
-            if diverged or (
-                last >= episode.lift_step - 1
-                and self._rule.decided(d, sensordata[r, last], float(sensordata[r, 0, self._rule.target_z]))
-            ):
+            state = np.empty((1, self.scene.nstate))
+            mujoco.mj_getState(m, d, state[0], full)
+            warm = d.qacc_warmstart[None].copy()
+            decided = bool(d.warning.number.any())  # diverged: the outputs hold from here, as natively
+            if not decided and last >= episode.lift_step - 1:
+                mujoco.mj_setState(m, scratch, state[0], full)  # the check never touches the roll-out's data
+                start_z = float(sensordata[r, 0, self._rule.target_z])
+                decided = self._rule.decided(scratch, sensordata[r, last], start_z)
+            if decided:
                 sensordata[r, stop:] = sensordata[r, last]
                 if states is not None:
                     states[r, stop:] = states[r, last]
                 return stop
-            state = np.empty((1, self.scene.nstate))
-            mujoco.mj_getState(m, d, state[0], full)
-            warm = d.qacc_warmstart[None].copy()
             start, stop = stop, min(stop + STOP_STRIDE, n)
 
 

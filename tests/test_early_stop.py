@@ -113,6 +113,10 @@ def _compare(case: Case) -> tuple[GraspResult, GraspResult, int, int]:
         steps = early.steps
     ra = evaluate(case.scene, a, ep.close_step, ik=ep.ik)
     rb = evaluate(case.scene, b, ep.close_step, ik=ep.ik)
+    for i in range(a.shape[0]):  # up to its last simulated step a roll-out is the native one, bit for bit
+        held = (b[i] == b[i, -1]).all(axis=1)
+        last = held.shape[0] - int(np.argmin(held[::-1])) if not held.all() else 0  # the held tail's first
+        np.testing.assert_array_equal(a[i, : last + 1], b[i, : last + 1])
     contacts = case.scene.finger_contact_adr
     np.testing.assert_array_equal(a[:, :, contacts], b[:, :, contacts])  # every onset, every count
     hand = case.scene.hand_pos_adr
