@@ -24,8 +24,12 @@ machine the least disturbed turn is the closest to what the code does; the media
 
 Per row: roll-outs/s, per core, ``limit_ratio`` (per core, against the limit on as many cores: ``limit``
 or ``limit 2t``) and ``speedup_vs_full`` (against ``full``, or ``farm full`` for the farm); ``steps`` is
-the share of the batch's physics steps simulated. Targets (issue "adaptation faster than the link"): the
-farm ≥ 0.8 × the limit and ≥ 1.5 × the full roll-outs. ``--json`` prints one JSON object per row.
+the share of the batch's physics steps simulated. The same ratios from CPU time (``cpu_limit_ratio``,
+``cpu_speedup_vs_full``; ``per_cpu_second``: roll-outs per CPU second of this process and, for the farm,
+its workers, median over the turns) hold still on a loaded machine, where the wall-clock ones swing with
+other work; they leave out what CPU time cannot see (a farm's workers idling while they wait). Targets
+(issue "adaptation faster than the link"): the farm ≥ 0.8 × the limit and ≥ 1.5 × the full roll-outs.
+``--json`` prints one JSON object per row.
 
 The closing note profiles one roll-out (the noise-free one 4 cm off): MuJoCo's own timers of a stepped
 roll-out (collision, constraint solver, the rest of the step) scaled to its native time, the episode's
@@ -45,6 +49,7 @@ import statistics
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Any
 
 import mujoco
@@ -173,20 +178,26 @@ def table(kind: str, repeats: int) -> tuple[list[dict[str, Any]], list[str]]:
             "farm full": (lambda: farm_full.evaluate(TARGET, *args), batch.size, 2),
             "farm": (lambda: farm.evaluate(TARGET, *args), batch.size, 2),
         }
+        workers = {"farm": farm.pids, "farm full": farm_full.pids}
         samples: dict[str, list[float]] = {name: [] for name in runs}
+        cpu: dict[str, list[float]] = {name: [] for name in runs}
         steps = (early.steps, early.rollouts)
         for turn in range(repeats + 1):
             for name, (fn, _, _) in runs.items():
+                pids = workers.get(name, ())
+                cpu0 = time.process_time() + _cpu_seconds(pids)
                 started = time.perf_counter()
                 fn()
                 if turn:  # turn 0 warms up (thread pools, caches, the farm's scenes)
                     samples[name].append(time.perf_counter() - started)
+                    cpu[name].append(time.process_time() + _cpu_seconds(pids) - cpu0)
             if turn == 0:
                 steps = (early.steps, early.rollouts)
         simulated = (early.steps - steps[0]) / ((early.rollouts - steps[1]) * episode.nstep)
     rate = {name: n / min(samples[name]) for name, (_, n, _) in runs.items()}
     median = {name: n / statistics.median(samples[name]) for name, (_, n, _) in runs.items()}
     per_core = {name: rate[name] / runs[name][2] for name in runs}
+    per_cpu = {name: n / statistics.median(cpu[name]) for name, (_, n, _) in runs.items()}
     rows = []
     for name in runs:
         cores = runs[name][2]
@@ -203,6 +214,9 @@ def table(kind: str, repeats: int) -> tuple[list[dict[str, Any]], list[str]]:
                 "limit_ratio": round(per_core[name] / per_core["limit" if cores == 1 else "limit 2t"], 3),
                 "speedup_vs_full": round(rate[name] / rate[base], 3),
                 "steps": round(simulated if name in ("early", "farm") else 1.0, 3),
+                "per_cpu_second": round(per_cpu[name], 3),
+                "cpu_limit_ratio": round(per_cpu[name] / per_cpu["limit" if cores == 1 else "limit 2t"], 3),
+                "cpu_speedup_vs_full": round(per_cpu[name] / per_cpu[base], 3),
             }
         )
     failures = int((~outcome.success).sum())
@@ -213,11 +227,13 @@ def table(kind: str, repeats: int) -> tuple[list[dict[str, Any]], list[str]]:
         f"{'row':>9} {'batch':>5} {'cores':>5} {'roll-outs/s':>11} {'per core':>8} {'limit_ratio':>11} "
         f"{'speedup_vs_full':>15} {'steps':>6}",
     ]
+    lines[-1] += f" {'per CPU s':>9} {'CPU: limit':>10} {'CPU: vs full':>12}"
     for r in rows:
         lines.append(
             f"{r['row']:>9} {r['batch']:>5} {r['cores']:>5} {r['rollouts_per_s']:>11.2f} "
             f"{r['per_core']:>8.2f} {r['limit_ratio']:>10.2f}× {r['speedup_vs_full']:>14.2f}× "
-            f"{r['steps']:>6.2f}"
+            f"{r['steps']:>6.2f} {r['per_cpu_second']:>9.2f} {r['cpu_limit_ratio']:>9.2f}× "
+            f"{r['cpu_speedup_vs_full']:>11.2f}×"
         )
     farm_row = rows[-1]
     lines.append(
@@ -305,6 +321,16 @@ def _track(scene: Scene, args: tuple[Any, ...]) -> None:
     h = float(scene.model.opt.timestep)
     poses, _, _ = commanded_poses(traj, dt, timing, h)
     scene.arm.track(np.concatenate([traj[:, :1], poses], axis=1), h, IK_STRIDE)
+
+
+def _cpu_seconds(pids: tuple[int | None, ...]) -> float:
+    """The CPU seconds (user and system) the processes ``pids`` have used so far (Linux ``/proc``)."""
+    total = 0.0
+    for pid in pids:
+        with contextlib.suppress(OSError, ValueError, IndexError):
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return total
 
 
 def _wiggle(b: int) -> np.ndarray:
