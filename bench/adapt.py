@@ -230,7 +230,7 @@ def main() -> None:
         )
         print(f"{'case':<44} {'status':<15} {'updates':>7} {'roll-outs':>8} {'seconds':>8} {'/ delay':>10}")
     rows = adaptations(args.cap, args.learners, delay, emit)
-    total = summary(rows, delay)
+    total = {**summary(rows, delay), "load_after": [round(x, 2) for x in os.getloadavg()]}
     emit(total)
     if not args.json and total.get("learned"):
         print(
