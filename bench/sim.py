@@ -62,10 +62,12 @@ from common import dmp
 from common.operator import scripted_demo, split_demo
 from common.scene import OBJECTS, Scene, build_scene
 from common.sim import (
+    IK_STRIDE,
     Episode,
     GraspSimulator,
     GraspTiming,
     build_episode,
+    commanded_poses,
     evaluate,
     simulate_reference,
 )
@@ -286,12 +288,14 @@ def profile(kind: str) -> tuple[list[dict[str, Any]], list[str]]:
         "constraint solver": d.timer[timer.mjTIMER_CONSTRAINT].duration / total,
     }
     share["other physics"] = 1.0 - sum(share.values())
-    ik = 0.0
-    if scene.arm is not None:
+    ik, control = 0.0, prep_one
+    if scene.arm is not None:  # each part timed on its own (a difference of two timings can go negative)
         ik = _best(lambda: _track(scene, one), 3)
+        q = _track(scene, one)
+        control = _best(lambda: _arm_controls(scene, one, q), 3)
     parts = {name: s * native for name, s in share.items()}
     parts["IK (batch of 1)"] = ik
-    parts["control (episode)"] = prep_one - ik
+    parts["control (episode)"] = control
     parts["python (evaluate)"] = python
     whole = sum(parts.values())
     rows = [
@@ -312,15 +316,28 @@ def profile(kind: str) -> tuple[list[dict[str, Any]], list[str]]:
     return rows, lines
 
 
-def _track(scene: Scene, args: tuple[Any, ...]) -> None:
-    """The arm's IK of a batch as ``build_episode`` runs it."""
-    from common.sim import IK_STRIDE, commanded_poses
-
+def _track(scene: Scene, args: tuple[Any, ...]) -> np.ndarray:
+    """The arm's IK of a batch as ``build_episode`` runs it (its commanded poses, then ``track``): the
+    joint positions at every step."""
     assert scene.arm is not None
     traj, dt, timing = args[0], args[1], args[2]
     h = float(scene.model.opt.timestep)
     poses, _, _ = commanded_poses(traj, dt, timing, h)
-    scene.arm.track(np.concatenate([traj[:, :1], poses], axis=1), h, IK_STRIDE)
+    return scene.arm.track(np.concatenate([traj[:, :1], poses], axis=1), h, IK_STRIDE)[0]
+
+
+def _arm_controls(scene: Scene, args: tuple[Any, ...], q: np.ndarray) -> None:
+    """The rest of the arm's episode building as ``build_episode`` runs it, given the IK's joints ``q``:
+    the commanded poses and grip, the hand's and the joint servos' controls, the initial states."""
+    assert scene.arm is not None
+    traj, dt, timing, objects = args
+    h = float(scene.model.opt.timestep)
+    poses, grips, _ = commanded_poses(traj, dt, timing, h)
+    control = np.empty((poses.shape[0], poses.shape[1], scene.nu))
+    hand = scene.grip_to_ctrl(grips)
+    control[:, :, : hand.shape[-1]] = hand[None]
+    control[:, :, scene.arm.ctrl_adr] = scene.arm.joint_controls(q, h)[:, 1:]
+    scene.initial_states(traj[:, 0, :], objects, arm_qpos=q[:, 0])
 
 
 def _cpu_seconds(pids: tuple[int | None, ...]) -> float:
