@@ -137,7 +137,8 @@ def test_a_plan_that_failed_in_simulation_is_never_deployed_and_exploration_nois
     """Two jobs whose DMP ends 4 cm beside the box (across the fingers: gentle, inside the envelope, but
     the hand closes beside the box). Without learning (``max_updates`` 0) the plan fails in simulation: it
     must be reported and never reach the robot. With learning, the deployed trajectory is the noise-free
-    policy that succeeded in simulation (row 0 of the farm's last batch), none of the explored roll-outs."""
+    policy that succeeded in simulation (row 0 of the farm's last batch), none of the explored roll-outs.
+    The farm's first batch of each job is the first check's one roll-out."""
     base = encode_job(scripted_demo("box"), "box", [0.0, 0.0, 0.035, 0.0, 0.0, 0.0])
     beside = base.dmp.model_copy(
         update={"goal": np.asarray(base.dmp.goal) + np.array([0.0, 0.04, 0, 0, 0, 0])}
@@ -167,12 +168,15 @@ def test_a_plan_that_failed_in_simulation_is_never_deployed_and_exploration_nois
         and job.state == "failed"
         and "no successful grasp in simulation" in str(job.summary.error)
     )
-    assert job.summary.attempts[0].succeeded_in_simulation is False and len(batches) == 1
+    # the first check's one roll-out (the job's first batch), then update 0 of the learning loop
+    assert job.summary.first_check is not None and job.summary.first_check.success is False
+    assert len(batches) == 2 and batches[0].shape[0] == 1
+    assert job.summary.attempts[0].succeeded_in_simulation is False
     assert deployed == [], "a plan that failed in simulation reached the robot"
 
     job, batches, deployed = records["learning"]
     assert job is not None and job.state == "succeeded", job.summary.error
-    assert job.summary.updates >= 1 and len(batches) == job.summary.updates + 1
+    assert job.summary.updates >= 1 and len(batches) == job.summary.updates + 2  # the first check's too
     ((reach, _, _),) = deployed
     noise_free = batches[-1][0]
     assert np.array_equal(reach, noise_free), "the deployed trajectory is the noise-free policy"
