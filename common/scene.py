@@ -65,7 +65,7 @@ from numpy.typing import ArrayLike, NDArray
 from common import arm as arm_module
 from common import frames
 from common.mujoco_log import route_log
-from common.vocabulary import OBJECT_KINDS, SCENE_KINDS
+from common.vocabulary import OBJECT_KINDS, SCENE_KINDS, SCENE_OBJECTS
 from common.workspace import TABLE_HALF, check_pose, check_poses
 
 route_log()  # a process a daemon spawned writes MuJoCo's warnings where the daemon's go (common.mujoco_log)
@@ -154,9 +154,77 @@ OBJECTS: dict[str, ObjectSpec] = {
         ObjectSpec("cube3", "cube", (0.025, 0.025, 0.025), 0.10, (0.9, 0.8, 0.2, 1.0), (-0.30, 0.30)),
     )
 }
+
+
+@dataclass(frozen=True)
+class PadSpec:
+    """A flat target pad on the table: something to put an object on, which the hand does not grasp.
+
+    It is a thin, heavy free body (so that its place, like an object's, is part of a roll-out's initial
+    state and may differ per roll-out), not a mark painted on the table. ``size`` is its half-extents."""
+
+    name: str
+    size: tuple[float, float, float]
+    mass: float
+    rgba: tuple[float, float, float, float]
+    default_xy: tuple[float, float]
+    kind: None = None
+    shape: str = "box"
+
+    @property
+    def half_height(self) -> float:
+        return self.size[2]
+
+    @property
+    def rest_height(self) -> float:
+        return self.size[2]
+
+    @property
+    def default_pose(self) -> Array:
+        return np.array([self.default_xy[0], self.default_xy[1], self.rest_height, 0.0, 0.0, 0.0])
+
+
+# The pad (10 × 10 cm, 4 mm thick, 1 kg) lies in front of the box, 30 cm towards -y; a place task puts an
+# object on it. It is only in the scenes that ask for it (``build_scene(..., pads=("pad",))``).
+PADS: dict[str, PadSpec] = {
+    spec.name: spec
+    for spec in (PadSpec("pad", (0.05, 0.05, 0.002), 1.0, (0.3, 0.35, 0.6, 1.0), (0.0, -0.30)),)
+}
 DEFAULT_HAND_POSE = np.array([-0.25, -0.15, 0.30, 0.0, 0.0, 0.0])  # where demonstrations start
 DEFAULT_HAND_POSE.flags.writeable = False
 GRASP_CLEARANCE = 0.022  # tool point height above the table in a top grasp
+
+
+def _check_registered() -> None:
+    """The scene's objects and pads are the vocabulary's scene objects, with the same kinds (the wire
+    validates the names a task refers to against the vocabulary, which cannot import this module)."""
+    for name, spec in (*OBJECTS.items(), *PADS.items()):
+        entry = SCENE_OBJECTS.get(name)
+        if entry is None or entry.kind != spec.kind:
+            raise RuntimeError(
+                f"scene body {name!r} ({spec.kind}) is not registered as such in SCENE_OBJECTS"
+            )
+
+
+_check_registered()
+
+
+def body_spec(name: str) -> ObjectSpec | PadSpec:
+    """The geometry of a scene body a task may refer to, by name: an object (``OBJECTS``) or a pad
+    (``PADS``). Kinds are not resolved here: a step names its object exactly."""
+    spec = OBJECTS.get(name) or PADS.get(name)
+    if spec is None:
+        known = sorted({*OBJECTS, *PADS})
+        raise ValueError(f"unknown scene object {name!r}; expected one of {known}")
+    return spec
+
+
+def support_top(name: str, pose: ArrayLike) -> Array:
+    """The centre of the top face of body ``name`` at ``pose`` ``(3,)``, world frame: where the centre of
+    the bottom of an object put on it goes (the body's own ``+z`` face, as it rests upright)."""
+    spec = body_spec(name)
+    p = check_pose("pose", pose)
+    return frames.pose_to_matrix(p)[:3, :3] @ np.array([0.0, 0.0, spec.half_height]) + p[:3]
 
 
 def resolve_object(target: str) -> str:
@@ -195,7 +263,9 @@ class Scene:
     ``object_pos_adr``/``object_quat_adr`` the target's body-frame position and orientation;
     ``hand_pos_adr`` the hand's root (tool point) position. ``mocap_id`` indexes ``MjData.mocap_pos``;
     ``object_body_ids``, ``object_joint_ids`` (free joints), ``object_qpos_adrs`` and ``rest_heights``
-    are by object name.
+    are by object name (pads included, when the scene has any: ``pads``). ``body_pos_adr`` and
+    ``body_quat_adr`` start every task body's position and orientation sensors, when the scene was built
+    with ``pose_sensors`` (else they are empty).
     """
 
     model: mujoco.MjModel
@@ -217,6 +287,14 @@ class Scene:
     fingers: tuple[str, ...] = FINGERS
     rest_heights: Mapping[str, float] = field(default_factory=dict)
     arm: arm_module.ArmModel | None = None
+    pads: tuple[str, ...] = ()
+    body_pos_adr: Mapping[str, int] = field(default_factory=dict)
+    body_quat_adr: Mapping[str, int] = field(default_factory=dict)
+
+    @property
+    def bodies(self) -> tuple[str, ...]:
+        """Every task body: the objects, then the pads (the order of their free joints in ``qpos``)."""
+        return (*self.objects, *self.pads)
 
     @property
     def kind(self) -> str:
@@ -314,13 +392,22 @@ def build_scene(
     object_poses: Mapping[str, ArrayLike] | None = None,
     objects: Sequence[str] | None = None,
     scene: str = "floating",
+    *,
+    pads: Sequence[str] = (),
+    pose_sensors: bool = False,
 ) -> Scene:
     """Build and compile the grasp scene.
 
     ``target`` is the object the fingers' contact sensors watch (a name or a kind, see
-    :func:`resolve_object`); ``object_poses`` overrides default poses by name (or kind); ``objects``
-    selects which task objects exist (default all five; the target is always included); ``scene`` is
-    ``"floating"`` (the hand on a mocap body) or ``"arm"`` (the hand on the 7-DoF arm, :mod:`common.arm`).
+    :func:`resolve_object`); ``object_poses`` overrides default poses by name (or kind, or a pad's name);
+    ``objects`` selects which task objects exist (default all five; the target is always included);
+    ``scene`` is ``"floating"`` (the hand on a mocap body) or ``"arm"`` (the hand on the 7-DoF arm,
+    :mod:`common.arm`). ``pads`` adds target pads (``PADS``; none by default). ``pose_sensors`` adds a
+    position and an orientation sensor on every task body (what a task of several steps judges its
+    placements by; off by default, so the grasp scenes keep their sensors).
+
+    Scenes built with the same ``objects`` and ``pads`` (in the same order) have the same bodies and the
+    same state layout whatever their target, so a state of one is a state of the other.
     """
     if scene not in SCENE_KINDS:
         raise ValueError(f"unknown scene {scene!r}; expected one of {list(SCENE_KINDS.names())}")
@@ -328,20 +415,31 @@ def build_scene(
     names = tuple(OBJECTS) if objects is None else tuple(dict.fromkeys(resolve_object(o) for o in objects))
     if name not in names:
         names = (name, *names)
-    poses = {n: OBJECTS[n].default_pose for n in names}
+    pad_names = tuple(dict.fromkeys(pads))
+    for pad in pad_names:
+        if pad not in PADS:
+            raise ValueError(f"unknown pad {pad!r}; expected one of {sorted(PADS)}")
+    poses = {n: OBJECTS[n].default_pose for n in names} | {n: PADS[n].default_pose for n in pad_names}
     for key, pose in (object_poses or {}).items():
-        obj = resolve_object(key)
+        obj = key if key in PADS else resolve_object(key)
         if obj not in poses:
-            raise ValueError(f"object_poses names {key!r}, which is not in this scene's objects {names}")
+            raise ValueError(
+                f"object_poses names {key!r}, which is not in this scene's objects {(*names, *pad_names)}"
+            )
         poses[obj] = check_pose(f"object_poses[{key!r}]", pose)
-    spec = _make_spec(name, names, poses, scene)
+    spec = _make_spec(name, names, poses, scene, pad_names, pose_sensors)
     model = spec.compile()
-    return _describe(model, name, names, poses, scene)
+    return _describe(model, name, names, poses, scene, pad_names, pose_sensors)
 
 
 # ---------------------------------------------------------------------------------------------- building
 def _make_spec(
-    target: str, names: tuple[str, ...], poses: Mapping[str, Array], kind: str = "floating"
+    target: str,
+    names: tuple[str, ...],
+    poses: Mapping[str, Array],
+    kind: str = "floating",
+    pads: tuple[str, ...] = (),
+    pose_sensors: bool = False,
 ) -> mujoco.MjSpec:
     spec = mujoco.MjSpec()
     spec.modelname = "mmt_grasp"
@@ -351,11 +449,15 @@ def _make_spec(
     _add_table(spec)
     for n in names:
         _add_object(spec, OBJECTS[n], poses[n])
+    for n in pads:
+        _add_object(spec, PADS[n], poses[n])
     if kind == "arm":
         _add_arm_hand(spec)
     else:
         _add_hand(spec)
     _add_sensors(spec, target, kind)
+    if pose_sensors:
+        _add_pose_sensors(spec, (*names, *pads))
     return spec
 
 
@@ -402,7 +504,7 @@ def _add_table(spec: mujoco.MjSpec) -> None:
     )
 
 
-def _add_object(spec: mujoco.MjSpec, obj: ObjectSpec, pose: Array) -> None:
+def _add_object(spec: mujoco.MjSpec, obj: ObjectSpec | PadSpec, pose: Array) -> None:
     body = spec.worldbody.add_body(name=obj.name, pos=pose[:3], quat=frames.euler_to_quat(pose[3:6]))
     body.add_freejoint(name=f"{obj.name}_free")
     cylinder = obj.shape == "cylinder"
@@ -600,12 +702,26 @@ def _add_sensors(spec: mujoco.MjSpec, target: str, kind: str = "floating") -> No
     )
 
 
+def _add_pose_sensors(spec: mujoco.MjSpec, bodies: tuple[str, ...]) -> None:
+    """A position and an orientation sensor (the body frame, ``mjOBJ_XBODY``) on each of ``bodies``."""
+    for body in bodies:
+        for suffix, stype in (
+            ("pos", mujoco.mjtSensor.mjSENS_FRAMEPOS),
+            ("quat", mujoco.mjtSensor.mjSENS_FRAMEQUAT),
+        ):
+            spec.add_sensor(
+                name=f"{body}_{suffix}", type=stype, objtype=mujoco.mjtObj.mjOBJ_XBODY, objname=body
+            )
+
+
 def _describe(
     model: mujoco.MjModel,
     target: str,
     names: tuple[str, ...],
     poses: Mapping[str, Array],
     kind: str = "floating",
+    pads: tuple[str, ...] = (),
+    pose_sensors: bool = False,
 ) -> Scene:
     def find(kind: mujoco.mjtObj, n: str) -> int:
         i = int(mujoco.mj_name2id(model, kind, n))
@@ -626,6 +742,7 @@ def _describe(
         return int(model.sensor_adr[find(mujoco.mjtObj.mjOBJ_SENSOR, n)])
 
     floating = kind == "floating"
+    bodies = (*names, *pads)
     return Scene(
         model=model,
         target=target,
@@ -634,19 +751,22 @@ def _describe(
         mocap_id=int(model.body_mocapid[body(MOCAP_BODY)]) if floating else -1,
         hand_body_id=body(HAND_BODY),
         hand_qpos_adr=qadr(f"{HAND_BODY}_free") if floating else -1,
-        object_body_ids={n: body(n) for n in names},
-        object_joint_ids={n: joint(f"{n}_free") for n in names},
-        object_qpos_adrs={n: qadr(f"{n}_free") for n in names},
+        object_body_ids={n: body(n) for n in bodies},
+        object_joint_ids={n: joint(f"{n}_free") for n in bodies},
+        object_qpos_adrs={n: qadr(f"{n}_free") for n in bodies},
         finger_contact_adr=np.array([sadr(f"{f}_contact") for f in FINGERS], dtype=np.int64),
         table_force_adr=sadr("table_force"),
         object_force_adr=sadr("object_force"),
         object_pos_adr=sadr("object_pos"),
         object_quat_adr=sadr("object_quat"),
         hand_pos_adr=sadr("hand_pos"),
-        rest_heights={n: OBJECTS[n].rest_height for n in names},
+        rest_heights={n: OBJECTS[n].rest_height for n in names} | {n: PADS[n].rest_height for n in pads},
         arm=None
         if floating
         else arm_module.ArmModel.from_model(model, arm_module.ArmKinematics.iiwa14(), arm_module.HOME),
+        pads=pads,
+        body_pos_adr={n: sadr(f"{n}_pos") for n in bodies} if pose_sensors else {},
+        body_quat_adr={n: sadr(f"{n}_quat") for n in bodies} if pose_sensors else {},
     )
 
 

@@ -9,7 +9,9 @@ Each kind of name has one registry here, and only here; everything else derives 
 - :data:`SCENE_KINDS` (floating, arm): ``world.scene`` in the avatar's config, the ``--scene`` choices;
 - :data:`WORLDS` (perceived, randomized, true): where learning places the object (``TaskSettings``, the
   avatar's ``pipeline.replan_world``, the grasp task);
-- :data:`TASKS` (grasp): what a job asks the avatar to do (``place`` and ``tower`` go here);
+- :data:`SCENE_OBJECTS` (box, cylinder, cube1 … cube3, pad): the named bodies of the task scene a step of a
+  task may refer to (``common.messages.TaskStep.reference``; their geometry is ``common.scene``'s);
+- :data:`TASKS` (grasp, place, tower): what a job asks the avatar to do, and the kinds of its steps;
 - :class:`JobState` (received … cancelled): the wire's ``JobStatus.state`` and ``JobResult.state``, the
   avatar's job store, the APIs.
 
@@ -24,10 +26,11 @@ a property of its entry, never an ``if`` on its name: how it explores (:class:`E
 can learn the goal, the roll-outs an update needs at least, and its label and colour in figures.
 
 **Adding an object kind** is one line in :data:`OBJECT_KINDS` (its name and primitive shape) and its
-objects' geometry and default places in ``common.scene.OBJECTS``. **Adding a scene kind** is one line in
+objects' geometry and default places in ``common.scene.OBJECTS``; each such object (or a pad) is also one
+line in :data:`SCENE_OBJECTS`, the names a task's steps may refer to. **Adding a scene kind** is one line in
 :data:`SCENE_KINDS` and its construction in ``common.scene``. **Adding a task** is one line in
-:data:`TASKS` and its implementation. **Adding a job state** is one member of :class:`JobState` (with its
-finality and meaning on the same line).
+:data:`TASKS` (with the kinds of its steps) and its implementation. **Adding a job state** is one member
+of :class:`JobState` (with its finality and meaning on the same line).
 
 Names are lower-case identifiers (``[a-z][a-z0-9_]*``, at most 32 characters): they travel in JSON,
 msgpack, TOML, CSV columns and file names. This module imports nothing of the project and nothing heavy.
@@ -286,6 +289,40 @@ OBJECT_KINDS: Final[Registry[ObjectKind]] = Registry(
 )
 
 
+# ---------------------------------------------------------------------------------------------- scene objects
+@dataclass(frozen=True, kw_only=True)
+class SceneObject(Entry):
+    """A named body of the task scene that a step of a task may refer to (DESIGN §10): an object of a
+    kind in :data:`OBJECT_KINDS`, which the hand can grasp, carry and stack, or (``kind`` ``None``) a
+    support the hand cannot grasp, such as a target pad on the table. Its geometry and default place are
+    ``common.scene``'s (``OBJECTS`` and ``PADS``), which checks that the two agree."""
+
+    kind: str | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.kind is not None and self.kind not in OBJECT_KINDS:
+            raise ValueError(f"scene object {self.name!r}: unknown object kind {self.kind!r}")
+
+    @property
+    def graspable(self) -> bool:
+        """Whether the hand can grasp it (a pad cannot: it only supports what is put on it)."""
+        return self.kind is not None
+
+
+SCENE_OBJECTS: Final[Registry[SceneObject]] = Registry(
+    "scene object",
+    [
+        SceneObject(name="box", kind="box", description="the box"),
+        SceneObject(name="cylinder", kind="cylinder", description="the cylinder"),
+        SceneObject(name="cube1", kind="cube", description="the red cube (the tower's base)"),
+        SceneObject(name="cube2", kind="cube", description="the green cube (the tower's middle)"),
+        SceneObject(name="cube3", kind="cube", description="the yellow cube (the tower's top)"),
+        SceneObject(name="pad", description="a flat target pad on the table, to put an object on"),
+    ],
+)
+
+
 # ---------------------------------------------------------------------------------------------- scenes
 @dataclass(frozen=True, kw_only=True)
 class SceneKind(Entry):
@@ -321,14 +358,47 @@ WORLDS: Final[Registry[World]] = Registry(
 
 
 # ---------------------------------------------------------------------------------------------- tasks
+STEP_KINDS: Final = ("grasp", "place")
+"""The kinds of step a task is made of (DESIGN §10): ``grasp`` (reach and grasp an object; it ends when
+the hand has closed on it and lifted it) and ``place`` (carry the object in the hand and put it on a
+support; it ends when the hand has opened and withdrawn)."""
+
+
 @dataclass(frozen=True, kw_only=True)
 class TaskKind(Entry):
-    """Something a job asks the avatar to do with the object."""
+    """Something a job asks the avatar to do. ``steps``: the kinds of its steps, in order (each a segment
+    of one demonstration cut where the grip changes; a grasp always comes first, and grasps and places
+    alternate: the hand holds one object at a time). ``stacks``: every place after the first puts its
+    object on the object the place before it put down (a tower)."""
+
+    steps: tuple[str, ...] = ("grasp",)
+    stacks: bool = False
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not self.steps or any(k not in STEP_KINDS for k in self.steps):
+            raise ValueError(f"task {self.name!r}: steps must be a non-empty sequence of {STEP_KINDS}")
+        expected = tuple(STEP_KINDS[i % 2] for i in range(len(self.steps)))
+        if self.steps != expected:
+            raise ValueError(f"task {self.name!r}: steps must alternate grasp and place from a grasp")
 
 
 TASKS: Final[Registry[TaskKind]] = Registry(
     "task",
-    [TaskKind(name="grasp", description="reach the object, close the hand on it and lift it")],
+    [
+        TaskKind(name="grasp", description="reach the object, close the hand on it and lift it"),
+        TaskKind(
+            name="place",
+            steps=("grasp", "place"),
+            description="pick an object and put it on a support (a target pad or another object)",
+        ),
+        TaskKind(
+            name="tower",
+            steps=("grasp", "place", "grasp", "place"),
+            stacks=True,
+            description="the paper's tower of three cubes: cube A on cube B, then cube C on A",
+        ),
+    ],
 )
 DEFAULT_TASK: Final = "grasp"
 
@@ -410,9 +480,11 @@ if TYPE_CHECKING:
     SceneName = str
     WorldName = str
     TaskName = str
+    SceneObjectName = str
 else:
     LearnerName = LEARNERS.field()
     ObjectKindName = OBJECT_KINDS.field()
     SceneName = SCENE_KINDS.field()
     WorldName = WORLDS.field()
     TaskName = TASKS.field()
+    SceneObjectName = SCENE_OBJECTS.field()
