@@ -18,7 +18,7 @@ reason             when
 ``too_large``      more bytes than the limit (checked before parsing; also refused by :func:`encode`)
 ``malformed``      not bytes, not msgpack, truncated, trailing bytes, non-UTF-8 text, bad array payload
 ``not_a_message``  the top level is not a map
-``schema_version`` ``schema_version`` missing or not :data:`~common.messages.SCHEMA_VERSION`
+``schema_version`` ``schema_version`` missing or not one of :data:`~common.messages.SUPPORTED_VERSIONS`
 ``unknown_type``   ``type`` missing or not a known message class
 ``unexpected_type`` a known message, but not one the caller said it expects
 ``bad_array``      an array of the wrong shape or dtype (e.g. weights that are not ``(6, K)``)
@@ -38,7 +38,7 @@ import msgpack
 import numpy as np
 from pydantic import ValidationError
 
-from common.messages import MESSAGE_TYPES, SCHEMA_VERSION, WireMessage
+from common.messages import MESSAGE_TYPES, SUPPORTED_VERSIONS, WireMessage
 
 DEFAULT_MAX_SIZE: Final = 64 * 1024
 """Default limit on an encoded message, bytes. A K = 50 JobRequest is about 3.5 KB."""
@@ -198,10 +198,11 @@ def _decode(data: Any, expect: Any, max_size: int) -> Any:
     if not isinstance(obj, dict):
         raise WireError(Reason.NOT_A_MESSAGE, f"a message is a map, got a {type(obj).__name__}")
     version = obj.get("schema_version")
-    if type(version) is not int or version != SCHEMA_VERSION:
+    if type(version) is not int or version not in SUPPORTED_VERSIONS:
+        supported = ", ".join(map(str, SUPPORTED_VERSIONS))
         raise WireError(
             Reason.SCHEMA_VERSION,
-            f"schema_version {version!r} is not the supported {SCHEMA_VERSION}",
+            f"schema_version {version!r} is not one of the supported {supported}",
             "schema_version",
         )
     tag = obj.get("type")

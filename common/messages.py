@@ -9,6 +9,13 @@ validated; in JSON mode they serialise as nested lists.
 Times are seconds: ``*_at`` fields and ``sent_at`` are the sender's wall clock (Unix time); durations are
 positive seconds. Poses are 6-D ``(x, y, z, roll, pitch, yaw)`` in metres and radians, in the world frame.
 
+Schema versions (:data:`SCHEMA_VERSION`, :data:`SUPPORTED_VERSIONS`): version 2 adds tasks of several
+steps to the :class:`JobRequest` (``task_kind``, ``object_name``, ``then``: DESIGN §10); every other message
+is field for field what it was in version 1. A decoder accepts both versions, so an older input station's
+single-grasp JobRequest (version 1) is still accepted; a version-1 message cannot carry the version-2
+fields (it is refused if it tries). :meth:`WireMessage.at_version` stamps a message with another supported
+version (e.g. to answer a peer in the version it speaks), refusing what that version cannot carry.
+
 Uplink (input → avatar): :class:`JobRequest`, :class:`JobCancel`, :class:`ResultAck`, :class:`Heartbeat`.
 Downlink (avatar → input): :class:`JobAck`, :class:`JobStatus`, :class:`JobResult`, :class:`WorldState`,
 :class:`Heartbeat`. ``common.keys`` names the key each is sent on; ``common.codec`` turns them into bytes.
@@ -37,18 +44,30 @@ from pydantic_core import PydanticCustomError
 from common import keys
 from common.vocabulary import (
     DEFAULT_LEARNER,
+    DEFAULT_TASK,
+    SCENE_OBJECTS,
+    STEP_KINDS,
+    TASKS,
     FinalJobState,
     JobState,
     LearnerName,
     ObjectKindName,
+    SceneObjectName,
+    TaskName,
     WorldName,
 )
 
 if TYPE_CHECKING:
     from common.dmp import Dmp
+    from common.sequence import StepTiming as SimStepTiming
     from common.sim import GraspTiming as SimGraspTiming
 
-SCHEMA_VERSION: Final = 1
+SCHEMA_VERSION: Final = 2
+"""The version this build writes (module docstring)."""
+SUPPORTED_VERSIONS: Final = (1, 2)
+"""The versions this build reads: 1 (a single grasp) and 2 (tasks of several steps)."""
+MAX_TASK_STEPS: Final = 8
+"""Most steps a task may have (four picks and places): bounds the avatar's planning per job."""
 N_DIMS: Final = 6
 MAX_BASIS: Final = 500
 """Most basis functions per dimension a JobRequest may carry (K = 500 is 24 KB of weights)."""
@@ -206,7 +225,15 @@ def _equal(a: Any, b: Any) -> bool:
 class WireMessage(WireModel):
     """A top-level message: what the codec sends and receives."""
 
-    schema_version: Literal[1] = SCHEMA_VERSION
+    schema_version: Literal[1, 2] = SCHEMA_VERSION
+
+    def at_version(self, version: int) -> WireMessage:
+        """This message stamped with schema ``version`` (one of :data:`SUPPORTED_VERSIONS`), validated
+        again: ``ValueError`` when it carries what that version cannot (a task of steps in version 1)."""
+        if version not in SUPPORTED_VERSIONS:
+            raise ValueError(f"schema version {version!r} is not one of {SUPPORTED_VERSIONS}")
+        fields = {name: getattr(self, name) for name in type(self).model_fields}
+        return type(self).model_validate({**fields, "schema_version": version})
 
 
 # ---------------------------------------------------------------------------------------------- parts
@@ -288,6 +315,42 @@ class GraspTiming(WireModel):
         return SimGraspTiming(**self.model_dump())
 
 
+class StepTiming(WireModel):
+    """What one step of a task does after its trajectory (``common.sequence.StepTiming`` on the wire, same
+    fields; :meth:`to_sim` converts): the grip changes over ``grip_duration`` (closing in a grasp, opening
+    in a place); ``rise_delay`` after the change began the hand rises straight up by ``rise_height`` metres
+    (the lift, or the withdrawal) in ``rise_duration``, then waits ``settle_duration``."""
+
+    grip_duration: Annotated[float, Field(gt=0.0, le=10.0)] = 0.8
+    rise_delay: Annotated[float, Field(ge=0.0, le=60.0)] = 0.2
+    rise_height: Annotated[float, Field(ge=0.0, le=0.5)] = 0.10
+    rise_duration: Annotated[float, Field(gt=0.0, le=10.0)] = 0.6
+    settle_duration: Annotated[float, Field(ge=0.0, le=60.0)] = 0.0
+
+    @classmethod
+    def from_sim(cls, timing: SimStepTiming) -> StepTiming:
+        return cls(**dataclasses.asdict(timing))
+
+    def to_sim(self) -> SimStepTiming:
+        from common.sequence import StepTiming as SimStepTiming  # MuJoCo only where a simulation is wanted
+
+        return SimStepTiming(**self.model_dump())
+
+
+class TaskStep(WireModel):
+    """One step of a task after the first (DESIGN §10): its kind, its reference object (the object a grasp
+    closes on, or the support a place puts the carried object on: a name in
+    ``common.vocabulary.SCENE_OBJECTS``) and that object's pose when the step was demonstrated, the DMP of
+    its trajectory and what it does after it."""
+
+    kind: Literal["grasp", "place"]
+    reference: SceneObjectName
+    reference_pose: Pose
+    """The reference object's pose in the operator's local model when the step was demonstrated."""
+    dmp: DmpSpec
+    timing: StepTiming = Field(default_factory=StepTiming)
+
+
 class TaskSettings(WireModel):
     """How the avatar may learn if the decoded DMP fails in simulation (ALGORITHMS.md, DESIGN §2.6).
 
@@ -329,7 +392,17 @@ def _now() -> float:
 
 # ---------------------------------------------------------------------------------------------- uplink
 class JobRequest(WireMessage):
-    """One demonstration, encoded: the DMP, the object as the operator saw it, grasp timing, task."""
+    """One demonstration, encoded: the DMP, the object as the operator saw it, grasp timing, task.
+
+    A task of several steps (schema version 2, DESIGN §10) keeps its first step, always a reach and grasp,
+    in the fields a single grasp has (``dmp``, ``object_kind``, ``object_pose``, ``grasp``), names that
+    object exactly in ``object_name`` (there are three cubes) and carries the steps after it in ``then``.
+    ``task_kind`` (``common.vocabulary.TASKS``) says what the steps are for and fixes their kinds; a task
+    has at most :data:`MAX_TASK_STEPS` steps; each step refers to a known scene object, a grasp to one the
+    hand can grasp that nothing stands on, a place to a support other than the object in the hand; in a
+    stack (the tower) each later place puts its object on the one placed before. :meth:`steps` lists every
+    step.
+    """
 
     type: Literal["JobRequest"] = "JobRequest"
     job_id: JobId
@@ -340,6 +413,89 @@ class JobRequest(WireMessage):
     """The object's pose in the operator's local model when the demonstration was recorded."""
     grasp: GraspTiming = Field(default_factory=GraspTiming)
     task: TaskSettings = Field(default_factory=TaskSettings)
+    task_kind: TaskName = DEFAULT_TASK
+    """What the job asks (version 2): ``grasp`` (one step), ``place`` or ``tower``."""
+    object_name: SceneObjectName | None = None
+    """The first step's object by name (version 2; required with ``then``); default: the first object of
+    ``object_kind``."""
+    then: Annotated[tuple[TaskStep, ...], Field(strict=False, max_length=MAX_ENTRIES)] = ()
+    """The steps after the first (version 2), in order."""
+
+    @model_validator(mode="after")
+    def _check_task(self) -> JobRequest:
+        problem = task_problem(self)
+        if problem is not None:
+            raise PydanticCustomError("task", "{msg}", {"msg": problem})
+        return self
+
+    @property
+    def first_object(self) -> str:
+        """The first step's object: ``object_name``, else the first scene object of ``object_kind``."""
+        if self.object_name is not None:
+            return self.object_name
+        return next(e.name for e in SCENE_OBJECTS if e.kind == self.object_kind)
+
+    def steps(self) -> tuple[TaskStep, ...]:
+        """Every step of the job, the first (the single grasp's fields) included."""
+        first = TaskStep(
+            kind="grasp",
+            reference=self.first_object,
+            reference_pose=self.object_pose,
+            dmp=self.dmp,
+            timing=StepTiming(
+                grip_duration=self.grasp.close_duration,
+                rise_delay=self.grasp.close_duration + self.grasp.hold_duration,
+                rise_height=self.grasp.lift_height,
+                rise_duration=self.grasp.lift_duration,
+                settle_duration=self.grasp.settle_duration,
+            ),
+        )
+        return (first, *self.then)
+
+
+def task_problem(request: JobRequest) -> str | None:
+    """What is wrong with ``request``'s task, in words, or ``None`` (the rules of :class:`JobRequest`)."""
+    if request.schema_version == 1 and (
+        request.then or request.task_kind != DEFAULT_TASK or request.object_name
+    ):
+        return (
+            "schema version 1 carries a single grasp; a task of several steps (task_kind, object_name, then) "
+            "needs schema version 2"
+        )
+    n = 1 + len(request.then)
+    if n > MAX_TASK_STEPS:
+        return f"a task has at most {MAX_TASK_STEPS} steps, this one has {n}"
+    if request.object_name is not None:
+        entry = SCENE_OBJECTS[request.object_name]
+        if entry.kind != request.object_kind:
+            return (
+                f"object_name {request.object_name!r} is a {entry.kind or 'pad'}, not a {request.object_kind}"
+            )
+    elif request.then:
+        return "a task of several steps names its first object exactly (object_name)"
+    kinds = ("grasp", *(s.kind for s in request.then))
+    expected = TASKS[request.task_kind].steps
+    if kinds != expected:
+        return f"a {request.task_kind} task has the steps {', '.join(expected)}; got {', '.join(kinds)}"
+    held: str | None = request.first_object
+    supporting: set[str] = set()
+    placed: str | None = None
+    for i, step in enumerate(request.then, start=2):
+        if step.kind == "grasp":
+            if not SCENE_OBJECTS[step.reference].graspable:
+                return f"step {i} grasps {step.reference!r}, which the hand cannot grasp"
+            if step.reference in supporting:
+                return f"step {i} grasps {step.reference!r}, which another object stands on"
+            held = step.reference
+            continue
+        assert held is not None and step.kind in STEP_KINDS
+        if step.reference == held:
+            return f"step {i} puts {held!r} on itself"
+        if TASKS[request.task_kind].stacks and placed is not None and step.reference != placed:
+            return f"step {i} of a {request.task_kind} puts {held!r} on {step.reference!r}, not on {placed!r}"
+        supporting.add(step.reference)
+        placed, held = held, None
+    return None
 
 
 class JobCancel(WireMessage):
