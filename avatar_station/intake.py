@@ -2,12 +2,17 @@
 
 A JobRequest arrives on ``mmt/up/jobs/<job_id>``. The key's id must be a canonical UUID; the payload must
 decode (``common.codec``: size limit, msgpack, schema version, message type, field types, finite arrays)
-into a :class:`~common.messages.JobRequest` whose id matches the key; its DMP must rebuild
-(``Dmp.from_arrays``) and roll out to finite poses; the object's pose, the DMP's start and goal and its
-roll-out must lie in the workspace (:mod:`common.workspace`; reason ``bad_pose``, the field named). Anything
-else is *rejected*: recorded with a reason
-code and a message (the job store keeps a ``rejected`` job when the key carries a usable id, otherwise a
-row in ``rejections``), and the reason goes back on the downlink. A rejection never raises out of here.
+into a :class:`~common.messages.JobRequest` whose id matches the key (a task of several steps is checked
+there too: ``common.messages.task_problem``); every step's DMP must rebuild (``Dmp.from_arrays``) and roll
+out to finite poses; every step's reference pose (the object's, for a single grasp), its DMP's start and goal
+and its roll-out must lie in the workspace (:mod:`common.workspace`; reason ``bad_pose``, the field named).
+Anything else is *rejected*: recorded with a reason code and a message (the job store keeps a ``rejected``
+job when the key carries a usable id, otherwise a row in ``rejections``), and the reason goes back on the
+downlink. A rejection never raises out of here.
+
+A valid task of several steps (``place``, ``tower``) is refused with ``unsupported_task`` for now: the
+avatar plans such tasks offline (``avatar_station.task_plan``), but its pipeline deploys single grasps
+only, and running just the first grasp of a tower would be a silent half of the job.
 """
 
 from __future__ import annotations
@@ -46,18 +51,33 @@ def parse_job_request(key: str, payload: bytes, *, max_size: int) -> Accepted | 
         return got
     request = got.message
     job_id = request.job_id  # the key's: decode_sample checked that they agree
-    try:
-        dmp = request.dmp.to_dmp()
-        _times, poses = dmp.rollout()
-    except (ValueError, FloatingPointError) as exc:
-        return Rejected(job_id, "bad_dmp", f"the DMP cannot be used: {exc}")
-    if not np.all(np.isfinite(poses)):
-        return Rejected(job_id, "bad_dmp", "the DMP rolls out to NaN or infinite poses")
-    try:
-        check_pose("object_pose", request.object_pose, workspace=True)
-        check_pose("dmp.start", dmp.start, workspace=True, slack=RECORDING_SLACK)
-        check_pose("dmp.goal", dmp.goal, workspace=True, slack=RECORDING_SLACK)
-        check_poses("the DMP's roll-out", poses, workspace=True, slack=RECORDING_SLACK)
-    except PoseError as exc:
-        return Rejected(job_id, "bad_pose", str(exc))
+    dmp: Dmp | None = None
+    for i, step in enumerate(request.steps(), start=1):
+        several = bool(request.then)
+        which = f"step {i}'s DMP" if several else "the DMP"
+        try:
+            rebuilt = step.dmp.to_dmp()
+            _times, poses = rebuilt.rollout()
+        except (ValueError, FloatingPointError) as exc:
+            return Rejected(job_id, "bad_dmp", f"{which} cannot be used: {exc}")
+        if not np.all(np.isfinite(poses)):
+            return Rejected(job_id, "bad_dmp", f"{which} rolls out to NaN or infinite poses")
+        prefix = f"step {i}'s " if several else ""
+        field = f"step {i}'s reference_pose" if several else "object_pose"
+        try:
+            check_pose(field, step.reference_pose, workspace=True)
+            check_pose(f"{prefix}dmp.start", rebuilt.start, workspace=True, slack=RECORDING_SLACK)
+            check_pose(f"{prefix}dmp.goal", rebuilt.goal, workspace=True, slack=RECORDING_SLACK)
+            check_poses(f"{which}'s roll-out", poses, workspace=True, slack=RECORDING_SLACK)
+        except PoseError as exc:
+            return Rejected(job_id, "bad_pose", str(exc))
+        dmp = rebuilt if dmp is None else dmp
+    assert dmp is not None
+    if request.then:
+        return Rejected(
+            job_id,
+            "unsupported_task",
+            f"a {request.task_kind} task of {1 + len(request.then)} steps is valid, but this avatar's "
+            "pipeline runs single grasps only (tasks of several steps are planned offline, not yet deployed)",
+        )
     return Accepted(job_id, request, dmp)
