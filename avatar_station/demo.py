@@ -1,7 +1,7 @@
 """The first end-to-end demo: demonstrate a grasp, encode it as DMPs, move the object, decode, simulate.
 
-``python -m avatar_station.demo [--object box|cylinder|cube] [--shift DX DY] [--scene floating|arm]
-[--render FILE.png] [--json]``
+``python -m avatar_station.demo [--task grasp|place|tower] [--object box|cylinder|cube] [--shift DX DY]
+[--scene floating|arm] [--learn] [--render FILE.png] [--json]``
 
 1. The scripted operator demonstrates a top grasp of the object at its default pose (the input station's
    local model).
@@ -15,8 +15,20 @@
 5. ``--render FILE.png`` saves an offscreen picture of the final grasp (``MUJOCO_GL=egl`` on a headless
    machine; it is the default here when unset).
 
-Exit status: 0 when the grasp succeeds, 1 when it fails, 2 on bad arguments, 3 when ``--render`` cannot
-create an offscreen GL context here (any other error while drawing is a traceback, like any other bug).
+``--task place`` or ``--task tower`` demonstrates a task of several steps instead (DESIGN §10): the
+scripted operator puts cube1 on the pad, or builds the tower (cube2 on cube1, cube3 on cube2) in one
+continuous motion; the input station's cutter (``input_station.steps``) cuts it into steps where the grip
+changes and encodes each as DMPs; ``--shift`` moves the support (the pad, or the tower's base cube) after
+the demonstration; the avatar's planner (``avatar_station.task_plan``) decodes each step against its
+reference object where the simulation has it when the step begins and simulates the whole sequence (the
+floating hand only). ``--learn`` learns the steps that fail (PI²). ``--json`` prints ``success``,
+``steps`` (a list of ``{kind, object, success, …}``) and the measured quantities; ``--render`` saves a
+strip of the task being done (the start and the end of every step). For the grasp, ``steps`` has its one
+step.
+
+Exit status: 0 when the grasp (or the task) succeeds, 1 when it fails, 2 on bad arguments, 3 when
+``--render`` cannot create an offscreen GL context here (any other error while drawing is a traceback,
+like any other bug).
 """
 
 from __future__ import annotations
@@ -33,6 +45,7 @@ import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
@@ -44,7 +57,10 @@ from common.operator import scripted_demo, split_demo
 from common.render import Camera, RenderError, render_frames, save_png
 from common.scene import FINGERS, Scene, build_scene, resolve_object
 from common.sim import Episode, GraspResult, GraspSimulator, GraspTiming, build_episode, evaluate
-from common.vocabulary import OBJECT_KINDS, SCENE_KINDS
+from common.vocabulary import OBJECT_KINDS, SCENE_KINDS, TASKS
+
+if TYPE_CHECKING:
+    from avatar_station.task_plan import TaskPlan
 
 log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
@@ -75,9 +91,12 @@ class DemoOutcome:
         return {f: bool(c) for f, c in zip(FINGERS, self.result.contacts_end[0], strict=True)}
 
     def to_json(self) -> dict[str, object]:
-        """A JSON-ready summary: ``success``, ``fingers``, ``lifted`` (metres), ``cost`` (total) and more."""
+        """A JSON-ready summary: ``success``, ``fingers``, ``lifted`` (metres), ``cost`` (total) and more;
+        ``task`` and ``steps`` (its one step) as a task's summary has them."""
         r = self.result
         return {
+            "task": "grasp",
+            "steps": [{"kind": "grasp", "object": self.target, "success": self.success}],
             "object": self.target,
             "shift": list(self.shift),
             "goal_transform": self.transform,
@@ -164,6 +183,82 @@ def run_demo(
     )
 
 
+@dataclass(frozen=True)
+class TaskOutcome:
+    """What a task demo did: the task, the support's shift, the plan (its steps' outcomes) and the picture."""
+
+    task: str
+    shift: tuple[float, float]
+    support: str
+    plan: TaskPlan
+    render: Path | None = None
+
+    @property
+    def success(self) -> bool:
+        return self.plan.success
+
+    def to_json(self) -> dict[str, object]:
+        """A JSON-ready summary: ``success``, ``steps`` (``kind``, ``object``, ``success`` and more) and the
+        placements' measures."""
+        out = self.plan.to_json()
+        return {
+            "task": self.task,
+            "shift": list(self.shift),
+            "moved": self.support,
+            **{k: v for k, v in out.items() if k != "task"},
+            "render": None if self.render is None else str(self.render),
+        }
+
+
+def run_task_demo(
+    task: str,
+    shift: Sequence[float] = (0.0, 0.0),
+    *,
+    transform: bool = True,
+    learn: bool = False,
+    render: str | Path | None = None,
+) -> TaskOutcome:
+    """Demonstrate ``task`` (``place`` or ``tower``), cut and encode it, move the support by ``shift``
+    (x, y metres) and plan it (module docstring); the support is seen where it truly is."""
+    from avatar_station.grasp_task import GraspLearning
+    from avatar_station.task_plan import TaskLearning, perceived_poses, plan_task, task_steps, task_world
+    from common.operator import scripted_task_demo
+    from input_station.steps import encode_task
+
+    if task not in TASKS or task == "grasp":
+        raise ValueError(f"run_task_demo runs place or tower, got {task!r}")
+    dx, dy = _check_shift(shift)
+    demo = scripted_task_demo(task)
+    request = encode_task(demo.demo, demo.poses)
+    steps = task_steps(request)
+    support = steps[1].reference  # the first place's support: the pad, or the tower's base cube
+    world = {n: np.array(p, dtype=float) for n, p in demo.poses.items()}
+    world[support] = world[support] + np.array([dx, dy, 0.0, 0.0, 0.0, 0.0])
+    source = perceived_poses(world, steps) if transform else (lambda step, _sim: step.demo_pose.copy())
+    settings = TaskLearning(GraspLearning(world="perceived"), learn=learn)
+    with task_world(steps, world) as sim:
+        plan = plan_task(
+            steps,
+            world,
+            source,
+            task_kind=request.task_kind,
+            hand_start=demo.demo.poses[0],
+            settings=settings,
+            world=sim,
+        )
+        path = None
+        if render is not None:
+            from common.render import save_png, task_strip
+
+            pixels, _labels = task_strip(
+                sim,
+                [(s.run, s.trajectory, s.policy_dmp.dt) for s in plan.steps],
+                sim.initial_state(demo.demo.poses[0], world),
+            )
+            path = save_png(Path(render), pixels)
+    return TaskOutcome(task, (dx, dy), support, plan, path)
+
+
 def render_final(scene: Scene, episode: Episode, state: Array, path: Path) -> Path:
     """Save a PNG of the scene in ``state`` (the last step of ``episode``), looking at the target."""
     model = scene.model
@@ -178,13 +273,31 @@ def render_final(scene: Scene, episode: Episode, state: Array, path: Path) -> Pa
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """The command line; returns the exit status (0 success, 1 failed grasp, 2 bad arguments, 3 no GL)."""
-    args = _parser().parse_args(argv)
+    """The command line; returns the exit status (0 success, 1 failed grasp or task, 2 bad arguments, 3 no
+    GL)."""
+    parser = _parser()
+    args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    outcome: DemoOutcome | TaskOutcome
     try:
-        outcome = run_demo(
-            args.object, args.shift, transform=not args.no_transform, render=args.render, scene=args.scene
-        )
+        if args.task == "grasp":
+            if args.learn:
+                parser.error("--learn is for tasks of several steps (--task place or tower)")
+            outcome = run_demo(
+                args.object or "box",
+                args.shift,
+                transform=not args.no_transform,
+                render=args.render,
+                scene=args.scene,
+            )
+        else:
+            if args.object is not None:
+                parser.error(f"--object is for --task grasp; the {args.task} task's objects are fixed")
+            if args.scene != "floating":
+                parser.error("tasks of several steps run in the floating scene only")
+            outcome = run_task_demo(
+                args.task, args.shift, transform=not args.no_transform, learn=args.learn, render=args.render
+            )
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -194,7 +307,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.json:
         print(json.dumps(outcome.to_json()))
     else:
-        print(_summary(outcome))
+        print(_summary(outcome) if isinstance(outcome, DemoOutcome) else _task_summary(outcome))
     return 0 if outcome.success else 1
 
 
@@ -202,7 +315,13 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m avatar_station.demo", description=__doc__.splitlines()[0])
     p.add_argument(
-        "--object", default="box", choices=OBJECT_KINDS.names(), help="the object to grasp (default box)"
+        "--task",
+        default="grasp",
+        choices=TASKS.names(),
+        help="grasp (default), place (cube1 on the pad) or tower (three cubes)",
+    )
+    p.add_argument(
+        "--object", choices=OBJECT_KINDS.names(), help="the object to grasp (--task grasp; default box)"
     )
     p.add_argument(
         "--shift",
@@ -210,7 +329,8 @@ def _parser() -> argparse.ArgumentParser:
         type=float,
         default=(0.0, 0.0),
         metavar=("DX", "DY"),
-        help="move the object by DX, DY metres after the demonstration",
+        help="move the object (a task's support: the pad, the tower's base) by DX, DY metres after the "
+        "demonstration",
     )
     p.add_argument(
         "--no-transform", action="store_true", help="decode without moving the goal with the object"
@@ -221,7 +341,12 @@ def _parser() -> argparse.ArgumentParser:
         choices=SCENE_KINDS.names(),
         help="the floating hand (default) or the hand on the 7-DoF arm",
     )
-    p.add_argument("--render", metavar="FILE.png", help="save a picture of the final grasp")
+    p.add_argument("--learn", action="store_true", help="learn the steps of a task that fail (PI²)")
+    p.add_argument(
+        "--render",
+        metavar="FILE.png",
+        help="save a picture of the final grasp (a task: a strip of its steps)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
     return p
 
@@ -244,6 +369,32 @@ def _summary(o: DemoOutcome) -> str:
             f"arm           IK residual {100 * r.ik_error[0]:.2f} cm at most "
             f"({100 * r.ik_grasp_error[0]:.2f} cm from the grasp on), "
             f"joints at least {np.degrees(r.joint_margin[0]):.1f}° from their limits"
+        )
+    if o.render is not None:
+        lines.append(f"picture       {o.render}")
+    return "\n".join(lines)
+
+
+def _task_summary(o: TaskOutcome) -> str:
+    plan = o.plan
+    lines = [
+        f"task          {o.task}: {o.support} moved by ({o.shift[0]:+.3f}, {o.shift[1]:+.3f}) m",
+        f"result        {'SUCCESS' if o.success else 'FAILED'}"
+        f"{'' if plan.dmp_alone_success or not o.success else f' after {plan.updates} updates'}",
+    ]
+    for s in plan.steps:
+        r = s.result
+        if s.step.kind == "grasp":
+            what = f"lifted {r['lift']:.3f} m with {int(r['fingers'])} fingers"
+        else:
+            what = (
+                f"on {s.step.reference} {100 * r['placement_error']:.1f} cm off centre, "
+                f"tilted {np.degrees(r['tilt']):.1f}°"
+            )
+        learned = f", {s.updates} updates" if s.loop is not None else ""
+        verdict = "ok" if s.succeeded else "FAILED"
+        lines.append(
+            f"step {s.step.index + 1}        {s.step.kind:5s} {s.step.obj}: {verdict} ({what}{learned})"
         )
     if o.render is not None:
         lines.append(f"picture       {o.render}")

@@ -369,6 +369,9 @@ class StepPlan:
     updates: int
     loop: LoopResult | None
     safety: SafetyReport
+    run: Step
+    """The step as it was simulated (its dwell included): with ``trajectory`` and ``policy_dmp.dt``, what
+    re-simulates it (pictures)."""
 
     @property
     def succeeded(self) -> bool:
@@ -562,7 +565,7 @@ def _simulate_step(
     assert batch.final_states is not None
     (report,) = envelope_reports(trajectory[None], policy.dt, run, settings.limits)
     row = batch.row(0)
-    plan = StepPlan(step, decoded, reference_pose, row, row, policy, trajectory, updates, loop, report)
+    plan = StepPlan(step, decoded, reference_pose, row, row, policy, trajectory, updates, loop, report, run)
     return _Simulated(plan, batch.final_states[0], batch.end_poses[0], state)
 
 

@@ -4,7 +4,8 @@ A grasp is simulated once with its full physics states recorded (:meth:`GraspSim
 ``with_states``), and chosen steps are drawn by MuJoCo's offscreen renderer from a fixed camera looking at
 where the object stood at the start, so the frames of a strip line up and the motion reads left to right.
 :func:`grasp_strip` picks the moments that tell a grasp's story: the start, mid-reach, the end of the
-reach (the hand open at the grasp pose), the hand closed, and the end of the lift.
+reach (the hand open at the grasp pose), the hand closed, and the end of the lift. :func:`task_strip` does
+the same for a task of several steps: the start and the end of every step (the tower being built).
 
 The GL backend is chosen when MuJoCo is first imported (``MUJOCO_GL``; ``egl`` works headless on this
 kind of machine, ``scripts/ensure-render-libs.sh`` installs it). This module does not set it: a caller
@@ -28,12 +29,14 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from common.scene import Scene
-from common.sim import Episode, GraspSimulator, GraspTiming, build_episode, evaluate
+from common.sequence import Step, TaskWorld
+from common.sim import CONTROL_SPEC, Episode, GraspSimulator, GraspTiming, build_episode, evaluate
 
 Array = NDArray[np.float64]
 Pixels = NDArray[np.uint8]
 FRAME_SIZE = (240, 320)  # rows, columns of one frame in a strip
 STRIP_MOMENTS = ("start", "mid-reach", "at the grasp", "closed", "lifted")
+TASK_MOMENTS = {"grasp": "grasped", "place": "placed"}  # a task's strip: the start, then each step's end
 GAP = 4  # white pixels between the frames of a strip
 
 
@@ -152,6 +155,49 @@ def grasp_strip(
     camera = grasp_camera(scene, object_pose, np.asarray(trajectory, dtype=float)[0])
     frames = render_frames(scene, episode, states, steps, camera, size)
     return strip(frames), success
+
+
+def task_strip(
+    world: TaskWorld,
+    steps: Sequence[tuple[Step, ArrayLike, float]],
+    state: ArrayLike,
+    size: tuple[int, int] = FRAME_SIZE,
+) -> tuple[Pixels, list[str]]:
+    """A strip of a task being done: the start, then the end of every step (e.g. the tower being built:
+    cube A grasped, A on B, C grasped, C on A), and the frames' labels. ``steps`` are the steps as
+    simulated with their trajectories ``(N, 6)`` and steps ``dt``; they are simulated again natively from
+    ``state`` with their states recorded, each from where the last one ended, and drawn from one camera
+    over the task's bodies."""
+    s = np.asarray(state, dtype=float)
+    shots: list[tuple[Scene, Array, Array]] = []
+    labels = ["start"]
+    for i, (step, trajectory, dt) in enumerate(steps):
+        episode = world.episode(step, np.asarray(trajectory, dtype=float)[None], dt, s)
+        if i == 0:
+            shots.append((episode.scene, s, episode.control[0, 0]))
+        _, states = world.rollout(episode, keep_states=True)
+        assert states is not None
+        s = states[0, -1]
+        shots.append((episode.scene, s, episode.control[0, -1]))
+        labels.append(f"{step.obj} {TASK_MOMENTS[step.kind]}")
+    scene = shots[0][0]
+    poses = world.body_poses(np.asarray(state, dtype=float))
+    centre = np.mean([p[:3] for n, p in poses.items() if n in world.objects], axis=0)
+    camera = Camera((float(centre[0]), float(centre[1]), 0.07), 1.0, 150.0, -14.0)
+    frames: list[Pixels] = []
+    data = mujoco.MjData(scene.model)
+    try:
+        renderer = mujoco.Renderer(scene.model, *size)
+    except Exception as exc:  # no GL context: say so plainly, whatever the backend raised
+        raise RenderError(f"offscreen rendering is unavailable ({type(exc).__name__}: {exc})") from exc
+    with renderer:
+        for shot_scene, shot_state, control in shots:
+            mujoco.mj_setState(shot_scene.model, data, shot_state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+            mujoco.mj_setState(shot_scene.model, data, control, CONTROL_SPEC)
+            mujoco.mj_forward(shot_scene.model, data)
+            renderer.update_scene(data, camera.mjv())
+            frames.append(renderer.render().copy())
+    return strip(frames), labels
 
 
 def png_bytes(pixels: Pixels) -> bytes:
