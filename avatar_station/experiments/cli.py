@@ -4,7 +4,14 @@
 
     mmt-experiment shift|uncertainty|curve|all [--reduced] [--out DIR] [--workers N] [--scene arm|floating]
                    [--seeds N] [--max-updates N] [--render] ...
+    mmt-experiment place|tower [--reduced] [--out DIR] [--seeds N] [--max-updates N] [--learners ...]
+                   [--errors CM,...] [--axes x,y,yaw] [--render]
     mmt-experiment report [--reduced] [--out DIR]      # figures and report.md from results.csv only
+
+``place`` and ``tower`` are the task sweeps (``avatar_station.experiments.tasks``): the support (the pad,
+or the tower's base cube) moved in x, y and yaw, and perceived with error, every learner; the floating
+hand only (``--scene`` does not apply), simulated in this process on ``--workers`` threads (at least 1).
+``all`` runs the grasp sweeps (what ``make experiments`` commits); a task sweep is asked for by name.
 
 Each finished run is appended to ``DIR/results.csv`` at once; running the same command again skips the
 runs already there, so an interrupted sweep (Ctrl-C, a kill, a reboot) continues where it stopped. After
@@ -41,6 +48,15 @@ from avatar_station.experiments.report import build_report
 from avatar_station.experiments.results import ResultsStore
 from avatar_station.experiments.runner import Runner, execute
 from avatar_station.experiments.sweeps import AXES, FULL, REDUCED, SWEEPS, SweepSize, plan
+from avatar_station.experiments.tasks import (
+    TASK_FULL,
+    TASK_REDUCED,
+    TASK_SWEEPS,
+    TaskSweepSize,
+    section_task,
+    task_figure,
+    task_runs,
+)
 from common.vocabulary import LEARNERS, OBJECT_KINDS, SCENE_KINDS
 
 log = logging.getLogger(__name__)
@@ -79,7 +95,9 @@ def parser() -> argparse.ArgumentParser:
         "perception uncertainty and learning-cost curves, with figures and a report.",
         epilog="Finished runs are kept in DIR/results.csv; the same command continues an interrupted sweep.",
     )
-    p.add_argument("sweep", choices=[*SWEEPS, "all", "report"], help="what to run ('report': only redraw)")
+    p.add_argument(
+        "sweep", choices=[*SWEEPS, *TASK_SWEEPS, "all", "report"], help="what to run ('report': only redraw)"
+    )
     p.add_argument(
         "--reduced", action="store_true", help="the reduced sweep (make experiments) instead of the full one"
     )
@@ -151,6 +169,28 @@ def sweep_size(args: argparse.Namespace) -> SweepSize:
     )
 
 
+def task_sweep_size(args: argparse.Namespace) -> TaskSweepSize:
+    """The task sweeps' preset (reduced or full) with the command line's overrides (``--axes`` keeps
+    those axes of the preset; ``--shifts`` and ``--yaws`` are the grasp sweeps')."""
+    base = TASK_REDUCED if args.reduced else TASK_FULL
+    shifts = dict(base.shifts)
+    if args.axes is not None:
+        shifts = {a: shifts[a] for a in args.axes if a in shifts}
+    return base.with_overrides(
+        seeds=args.seeds,
+        cap=args.max_updates,
+        learners=args.learners,
+        shifts=shifts,
+        errors=None if args.errors is None else tuple(round(v / 100, 4) for v in args.errors),
+    )
+
+
+def planned_keys(size: SweepSize, task_size: TaskSweepSize, scene: str) -> set[str]:
+    """The keys of every run the sweeps at these sizes plan (what the figures and the report cover)."""
+    keys = {s.key for s in plan(list(SWEEPS), size, scene)}
+    return keys | {s.key for sweep in TASK_SWEEPS for s in task_runs(sweep, task_size)}
+
+
 def _meta(folder: Path) -> dict[str, Any]:
     path = folder / "meta.json"
     try:
@@ -176,6 +216,8 @@ def write_outputs(folder: Path, rows: list[dict[str, Any]], meta: dict[str, Any]
     written.append(figures.uncertainty_figure(rows, folder / "uncertainty.png"))  # type: ignore[arg-type]
     written.append(figures.curve_figure(rows, folder / "curve.png"))  # type: ignore[arg-type]
     written.append(figures.wall_time_figure(rows, delay, folder / "wall_time.png"))  # type: ignore[arg-type]
+    for sweep in TASK_SWEEPS:
+        written.append(task_figure(rows, sweep, folder / f"{sweep}.png"))  # type: ignore[arg-type]
     made = [p for p in written if p is not None]
     pictures = sorted((folder / "grasps").glob("*.png")) if (folder / "grasps").is_dir() else []
     text = build_report(
@@ -185,6 +227,7 @@ def write_outputs(folder: Path, rows: list[dict[str, Any]], meta: dict[str, Any]
         [f"grasps/{p.name}" for p in pictures],
         delay=delay,
         scenario=SCENARIO,
+        sections=[line for sweep in TASK_SWEEPS for line in section_task(rows, sweep, meta)],
     )
     (folder / "report.md").write_text(text, encoding="utf-8")
     return [*made, folder / "report.md"]
@@ -197,6 +240,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
         size = sweep_size(args)
+        task_size = task_sweep_size(args)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -216,11 +260,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     meta = _meta(folder)
     started = time.monotonic()
     status = 0
-    if args.sweep != "report":
+    if args.sweep in TASK_SWEEPS:
+        status = _run_task(args, argv, task_size, args.sweep, store, meta, started)
+    elif args.sweep != "report":
         status = _run(args, argv, size, sweeps, store, meta, started)
-        if status == 130:
-            return status
-    keys = {s.key for s in plan(list(SWEEPS), size, args.scene)}
+    if status == 130:
+        return status
+    keys = planned_keys(size, task_size, args.scene)
     rows = [r for r in store.rows() if r["key"] in keys]
     for path in write_outputs(folder, rows, meta):
         print(path)
@@ -281,6 +327,48 @@ def _run(
         finally:
             record["seconds"] = round(time.monotonic() - started, 1)
             meta["elapsed"] = round(sum(float(i["seconds"]) for i in invocations if i["runs"]), 1)
+            _save_meta(folder, meta)
+    return status
+
+
+def _run_task(
+    args: argparse.Namespace,
+    argv: Sequence[str],
+    size: TaskSweepSize,
+    sweep: str,
+    store: ResultsStore,
+    meta: dict[str, Any],
+    started: float,
+) -> int:
+    """Run one task sweep (``place`` or ``tower``) into ``store``; the exit status."""
+    import mujoco
+
+    from avatar_station.experiments.tasks import TaskPictures, TaskRunner
+
+    folder: Path = args.out
+    tasks = meta.setdefault("tasks", {})
+    tasks[sweep] = {
+        "command": "mmt-experiment " + shlex.join(argv),
+        "size": {"name": size.name, "seeds": size.seeds, "cap": size.cap},
+        "threads": max(args.workers, 1),
+        "mujoco": mujoco.__version__,
+        "cores": os.cpu_count(),
+    }
+    status = 0
+    with TaskRunner(max(args.workers, 1)) as runner:
+        hook = TaskPictures(folder, size, runner) if args.render else None
+        try:
+            bar = ProgressBar(sweep, enabled=not args.quiet)
+            execute(task_runs(sweep, size), store, runner, progress=bar, after_run=hook)  # type: ignore[arg-type]
+        except KeyboardInterrupt:
+            print(
+                f"\ninterrupted: {len(store)} runs are kept in {store.path}; the same command continues",
+                file=sys.stderr,
+            )
+            status = 130
+        finally:
+            previous = float(tasks[sweep].get("elapsed", 0.0))
+            tasks[sweep]["elapsed"] = round(previous + time.monotonic() - started, 1)
             _save_meta(folder, meta)
     return status
 

@@ -248,9 +248,14 @@ def wall_time_figure(rows: Sequence[Row], delay: float, path: Path) -> Path | No
     return _save(fig, path)
 
 
-def grasp_figure(strips: Sequence[tuple[str, np.ndarray]], title: str, path: Path) -> Path:
-    """Grasp strips (:func:`common.render.grasp_strip`), one row each with its caption, the moments of
-    the strip named above the first row."""
+def grasp_figure(
+    strips: Sequence[tuple[str, np.ndarray]],
+    title: str,
+    path: Path,
+    moments: Sequence[str] = STRIP_MOMENTS,
+) -> Path:
+    """Grasp strips (:func:`common.render.grasp_strip`), one row each with its caption, the ``moments`` of
+    the strip named above the first row (a task's strip names its own: ``common.render.task_strip``)."""
     n = len(strips)
     height, width = strips[0][1].shape[:2]
     fig_w = 13.0
@@ -263,8 +268,8 @@ def grasp_figure(strips: Sequence[tuple[str, np.ndarray]], title: str, path: Pat
         ax.set_yticks([])
         ax.set_title(caption, fontsize=9, loc="left")
         if i == 0:
-            frame = pixels.shape[1] / len(STRIP_MOMENTS)
-            for k, moment in enumerate(STRIP_MOMENTS):
+            frame = pixels.shape[1] / len(moments)
+            for k, moment in enumerate(moments):
                 ax.text(frame * (k + 0.5), 12, moment, color="white", ha="center", va="top", fontsize=8)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()

@@ -587,9 +587,11 @@ def build_report(
     *,
     delay: float,
     scenario: str = "moon",
+    sections: Sequence[str] = (),
 ) -> str:
     """The whole ``report.md`` (module docstring). ``figures`` and ``pictures`` are file names relative
-    to the report; ``delay`` is the ``scenario`` link's one-way delay (seconds)."""
+    to the report; ``delay`` is the ``scenario`` link's one-way delay (seconds); ``sections`` are more
+    lines to put before the figures (the task sweeps', ``avatar_station.experiments.tasks``)."""
     shift = [r for r in rows if r["sweep"] == "shift"]
     unc = [r for r in rows if r["sweep"] == "uncertainty"]
     curve = [r for r in rows if r["sweep"] == "curve"]
@@ -601,6 +603,7 @@ def build_report(
     out += section_curve(curve)
     out += section_uncertainty(unc)
     out += section_wall_time(rows, delay, scenario)
+    out += list(sections)
     out += ["## Figures", "", *(f"![{Path(f).stem}]({f})" for f in figures)]
     if pictures:
         out += [

@@ -6,7 +6,12 @@ by a kill (a torn last line, a wrong number of fields) is dropped when the file 
 is rewritten without it before anything is appended. One process writes a folder at a time.
 
 Rows are read back typed (:func:`typed`): integers, floats and booleans as such, empty cells as ``None``,
-``costs`` (the noise-free policy's cost at every update, space-separated) as a list of floats.
+``costs`` (the noise-free policy's cost at every update, space-separated) and the per-step columns of a
+task (space-separated, one entry per step, ``nan`` where a step does not measure the quantity) as lists.
+
+A file written before the task columns existed (its header is the first columns of :data:`COLUMNS`) is
+read with them empty (its rows are grasps) and rewritten with the whole header before anything is
+appended; a file with any other header is refused.
 """
 
 from __future__ import annotations
@@ -45,15 +50,47 @@ COLUMNS: tuple[str, ...] = (
     "rollouts",
     "wall_time",
     "costs",
+    "task",
+    "steps",
+    "step_kinds",
+    "step_dmp_alone",
+    "step_success",
+    "step_updates",
+    "placement_error",
+    "tilt",
+    "support_shift",
+    "dropped",
+    "dmp_alone_placement_error",
 )
 """``status``: ``dmp_alone`` (update 0 grasped, no learning), ``learned`` (success after ``updates``
 learner updates), ``not_within_cap`` (no success within ``cap`` updates), ``unreachable`` (the DMP alone's
 grasp is out of the arm's reach; not learned, see ``SweepSize.skip_unreachable``). ``updates``: updates
 to the first success (empty when none). ``wall_time``: seconds the run took (the DMP alone's check, or
-the whole learning loop)."""
+the whole learning loop).
 
+A task's row (``task`` ``place`` or ``tower``; empty in a grasp's row from before tasks, which is a grasp)
+adds ``steps`` (how many), ``step_kinds``, and per step: whether the DMP alone succeeded
+(``step_dmp_alone``, 1 or 0), whether the final plan did (``step_success``), the updates it took
+(``step_updates``), and the final plan's measured quantities: ``placement_error`` (m), ``tilt`` (rad),
+``support_shift`` (m) and ``dropped`` (1 or 0) of every place (``nan`` for a grasp), and the DMP alone's
+``dmp_alone_placement_error``."""
+
+FLOAT_LISTS = frozenset(
+    {
+        "costs",
+        "step_dmp_alone",
+        "step_success",
+        "step_updates",
+        "placement_error",
+        "tilt",
+        "support_shift",
+        "dropped",
+        "dmp_alone_placement_error",
+    }
+)
+TEXT_LISTS = frozenset({"step_kinds"})
 STATUSES = ("dmp_alone", "learned", "not_within_cap", "unreachable")
-_INT = {"seed", "cap", "dmp_alone_fingers", "updates", "final_fingers", "rollouts"}
+_INT = {"seed", "cap", "dmp_alone_fingers", "updates", "final_fingers", "rollouts", "steps"}
 _FLOAT = {
     "shift",
     "error",
@@ -76,7 +113,7 @@ def _cell(value: Any) -> str:
     if isinstance(value, float):
         return f"{value:.6g}"
     if isinstance(value, list | tuple):
-        return " ".join(f"{float(v):.6g}" for v in value)
+        return " ".join(v if isinstance(v, str) else f"{float(v):.6g}" for v in value)
     return str(value)
 
 
@@ -86,15 +123,17 @@ def typed(row: Mapping[str, str]) -> dict[str, Any]:
     for name in COLUMNS:
         text = row.get(name, "")
         if text == "":
-            out[name] = [] if name == "costs" else None
+            out[name] = [] if name in FLOAT_LISTS | TEXT_LISTS else None
         elif name in _INT:
             out[name] = int(float(text))
         elif name in _FLOAT:
             out[name] = float(text)
         elif name in _BOOL:
             out[name] = text == "true"
-        elif name == "costs":
+        elif name in FLOAT_LISTS:
             out[name] = [float(v) for v in text.split()]
+        elif name in TEXT_LISTS:
+            out[name] = text.split()
         else:
             out[name] = text
     return out
@@ -123,15 +162,16 @@ class ResultsStore:
             if torn:
                 self._rewrite()
             return
-        if tuple(header) != COLUMNS:
+        older = len(header) < len(COLUMNS) and tuple(header) == COLUMNS[: len(header)]
+        if tuple(header) != COLUMNS and not older:
             raise ValueError(
                 f"{self.path} has other columns than this version writes; use another --out folder"
             )
         for fields in reader:
-            if len(fields) != len(COLUMNS) or not fields[0] or fields[0] in self._keys:
+            if len(fields) != len(header) or not fields[0] or fields[0] in self._keys:
                 torn = True
                 continue
-            row = dict(zip(COLUMNS, fields, strict=True))
+            row = dict(zip(header, fields, strict=True)) | {c: "" for c in COLUMNS[len(header) :]}
             try:
                 typed(row)
             except ValueError:
@@ -139,7 +179,7 @@ class ResultsStore:
                 continue
             self._rows.append(row)
             self._keys.add(row["key"])
-        if torn:
+        if torn or older:
             self._rewrite()
 
     def _rewrite(self) -> None:
