@@ -343,6 +343,9 @@ class TaskLearning:
     nthread: int = 1
     place_margin: float = 2.0 / 3.0
     """A place learns until it lands within this fraction of the tolerance (:class:`StepTask`)."""
+    max_steps: int | None = None
+    """Updates at most per learned step (``None``: the loop's ``max_updates``); the exploration still
+    follows the schedule of ``max_updates`` (a capped run is the start of the full one)."""
     draws: Callable[[TaskStepPlan, Array], Draws] | None = None
     """Per step, given its decoded reference pose: the draws of a randomized world (default Gaussian)."""
 
@@ -615,7 +618,8 @@ def _learn_step(
         check_success=learning.check_success,
         place_margin=settings.place_margin,
     )
-    result = LearningLoop(decoded, task, learning.loop_settings(), seed=seed).run()
+    steps = None if settings.max_steps is None else settings.max_steps + 1  # update 0 is the DMP alone
+    result = LearningLoop(decoded, task, learning.loop_settings(), seed=seed).run(max_steps=steps)
     policy = replace(decoded, weights=result.policy.weights.copy(), goal=result.policy.goal.copy())
     hand = decoded.start
     return _simulate_step(
