@@ -230,7 +230,7 @@ def place_pose(carried: str, support: str, support_pose: ArrayLike, *, gap: floa
     ``support`` at ``support_pose``: the carried object's centre over the support's top centre, its bottom
     ``gap`` above the support's top, turned to the support's yaw; the tool point never lower than
     ``PLACE_FLOOR`` above the table."""
-    s = _check_pose("support_pose", support_pose)
+    s = check_pose("support_pose", support_pose)
     top = support_top(support, s)
     held = np.array(held_pose(carried))
     turn = frames.euler_to_matrix([0.0, 0.0, s[5]])
@@ -240,7 +240,7 @@ def place_pose(carried: str, support: str, support_pose: ArrayLike, *, gap: floa
 
 def resting_pose(carried: str, support: str, support_pose: ArrayLike) -> Array:
     """Where ``carried`` rests when put on ``support`` by :func:`place_pose` (centred, support's yaw)."""
-    s = _check_pose("support_pose", support_pose)
+    s = check_pose("support_pose", support_pose)
     top = support_top(support, s)
     return np.array([top[0], top[1], top[2] + OBJECTS[carried].half_height, 0.0, 0.0, s[5]])
 
@@ -293,7 +293,7 @@ def scripted_task_demo(
         raise ValueError("a tremor needs a random generator (rng)")
     world = _world(poses, tuple(n for pick in chosen for n in pick))
     initial = {n: p.copy() for n, p in world.items()}
-    hand = DEFAULT_HAND_POSE.copy() if start is None else _check_pose("start", start)
+    hand = DEFAULT_HAND_POSE.copy() if start is None else check_pose("start", start)
     segments: list[tuple[float, Array, Array, float, float]] = []
     for obj, support in chosen:
         segments += _pick_segments(timing, hand, obj, world[obj], support, world[support])
@@ -312,7 +312,7 @@ def _world(poses: Mapping[str, ArrayLike] | None, needed: tuple[str, ...]) -> di
     world = {n: body_spec(n).default_pose for n in needed}
     for name, pose in (poses or {}).items():
         body_spec(name)
-        world[name] = _check_pose(f"poses[{name!r}]", pose)
+        world[name] = check_pose(f"poses[{name!r}]", pose)
     return world
 
 
