@@ -474,6 +474,11 @@ def task_problem(request: JobRequest) -> str | None:
     elif request.then:
         return "a task of several steps names its first object exactly (object_name)"
     kinds = ("grasp", *(s.kind for s in request.then))
+    for i in range(1, len(kinds)):  # the hand holds one object at a time: closes and opens alternate
+        if kinds[i] == kinds[i - 1] == "place":
+            return f"step {i + 1} opens the hand to place, but it opened at step {i} and never closed again"
+        if kinds[i] == kinds[i - 1] == "grasp":
+            return f"step {i + 1} closes the hand to grasp, but it still holds what step {i} grasped"
     expected = TASKS[request.task_kind].steps
     if kinds != expected:
         return f"a {request.task_kind} task has the steps {', '.join(expected)}; got {', '.join(kinds)}"

@@ -5,10 +5,13 @@
   (a CSV or NPZ file, base64) — or a raw CSV (``text/csv``) / NPZ (``application/x-npz``) body with the
   object in the query string — or a multipart form (``curl -F file=@demo.csv -F object=box``) whose
   ``file`` part is a CSV or NPZ file. The demonstration is encoded, stored and sent; the answer is the
-  new job. Bodies are capped as they stream in (413); parsing and encoding run in a separate process
-  (:mod:`input_station.uploads`), one upload at a time, so the station keeps answering (``/health``,
-  the display, the device) during a large upload. A file over the limits is 413, an unusable one 422,
-  with the reason and never an echo of the body.
+  new job. ``task_kind`` (``place``, ``tower``, ``grasp``; JSON field, query parameter or form field)
+  cuts it into the task's steps where the grip changes (:mod:`input_station.steps`); a demonstration that
+  cannot be that task is 422 with the reason. The job's ``task_kind`` and ``steps`` (kind and reference
+  object of each) are in the answer and in the job's ``meta``. Bodies are capped as they stream in
+  (413); parsing and encoding run in a separate process (:mod:`input_station.uploads`), one upload at a
+  time, so the station keeps answering (``/health``, the display, the device) during a large upload. A
+  file over the limits is 413, an unusable one 422, with the reason and never an echo of the body.
 - ``GET /jobs``, ``GET /jobs/{id}``: jobs as the operator sees them, delayed by the link.
 - ``POST /jobs/{id}/cancel`` (token).
 - ``GET /health``: the remote site's reachability, counters, the local model.
@@ -53,7 +56,13 @@ class InputControl(Protocol):
     ) -> InputJob: ...
 
     def submit_upload(
-        self, content_type: str, body: Path, object_kind: str | None, learner: str | None, task: TaskSettings
+        self,
+        content_type: str,
+        body: Path,
+        object_kind: str | None,
+        learner: str | None,
+        task: TaskSettings,
+        task_kind: str | None = None,
     ) -> InputJob: ...
 
     def cancel(self, job_id: str, reason: str) -> InputJob | None: ...
@@ -69,6 +78,9 @@ class SubmittedJob(BaseModel):
     raw_bytes: int
     object_kind: str
     object_pose: list[float]
+    task_kind: str = "grasp"
+    steps: list[dict[str, str]] = []
+    """Each step's ``kind`` and ``reference`` object (a single grasp: its one step)."""
 
 
 def create_app(control: InputControl, token: str = "", default_task: TaskSettings | None = None) -> FastAPI:
@@ -89,6 +101,8 @@ def create_app(control: InputControl, token: str = "", default_task: TaskSetting
             raw_bytes=int(job.meta.get("raw_bytes", 0)),
             object_kind=str(job.meta["object_kind"]),
             object_pose=list(job.meta["object_pose"]),
+            task_kind=str(job.meta.get("task_kind", "grasp")),
+            steps=list(job.meta.get("steps", [])),
         )
 
     @app.post(
@@ -102,11 +116,14 @@ def create_app(control: InputControl, token: str = "", default_task: TaskSetting
         request: Request,
         object: Annotated[ObjectKindName | None, Query(description="for raw file bodies")] = None,
         learner: Annotated[str | None, Query(description="for raw file bodies")] = None,
+        task_kind: Annotated[
+            str | None, Query(description="grasp, place or tower: cut into the task's steps")
+        ] = None,
     ) -> SubmittedJob:
         ctype = request.headers.get("content-type", "")
         multipart = ctype.split(";")[0].strip().lower() == "multipart/form-data"
         body = await spool_body(request, MAX_FILE_BYTES + (MULTIPART_OVERHEAD if multipart else 0))
-        work = partial(control.submit_upload, ctype, body, object, learner, base_task)
+        work = partial(control.submit_upload, ctype, body, object, learner, base_task, task_kind)
         try:
             job = await anyio.to_thread.run_sync(work, limiter=uploads)
         except Refused as exc:

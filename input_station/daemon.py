@@ -158,14 +158,20 @@ class InputDaemon(Station):
         return self.submit_request(request, raw_bytes=int(demo.times.size * 8 * 8), source=source)
 
     def submit_upload(
-        self, content_type: str, body: Path, object_kind: str | None, learner: str | None, task: TaskSettings
+        self,
+        content_type: str,
+        body: Path,
+        object_kind: str | None,
+        learner: str | None,
+        task: TaskSettings,
+        task_kind: str | None = None,
     ) -> InputJob:
         """An uploaded body in a file (JSON, CSV, NPZ or a multipart form), parsed and encoded in the upload
-        process against the local model's poses, then stored and sent (``input_station.uploads.Refused``
-        if it is unusable)."""
+        process against the local model's poses (cut into steps for a ``task_kind``), then stored and sent
+        (``input_station.uploads.Refused`` if it is unusable)."""
         poses = {name: [float(v) for v in self.model.pose(name)] for name in OBJECTS}
         prepared = self.uploads.prepare(
-            content_type, body, object_kind, learner, task, poses, self.config.n_basis
+            content_type, body, object_kind, learner, task, poses, self.config.n_basis, task_kind
         )
         return self.submit_request(
             decode_prepared(prepared), raw_bytes=prepared.raw_bytes, source=prepared.source
@@ -176,6 +182,8 @@ class InputDaemon(Station):
         meta = {
             "object_kind": request.object_kind,
             "object_pose": [float(v) for v in request.object_pose],
+            "task_kind": request.task_kind,
+            "steps": [{"kind": s.kind, "reference": s.reference} for s in request.steps()],
             "learner": request.task.learner,
             "request_bytes": len(data),
             "raw_bytes": raw_bytes,

@@ -13,6 +13,14 @@ in a process of their own.
 - :func:`prepare` turns one upload (a JSON body, a raw CSV or NPZ, a multipart form) into an encoded
   JobRequest, or raises :class:`Refused` with the HTTP status and the reason (413 over a limit, 422
   unusable). It is pure: the local model's poses and the defaults come in as arguments.
+- A ``task_kind`` (``grasp``, ``place``, ``tower``: JSON field, query parameter or form field) makes the
+  demonstration a task (DESIGN §10): it is cut into steps where the grip changes and each step is encoded
+  against its reference object where the local model has it (:func:`input_station.steps.encode_task`;
+  the scripted operator then demonstrates the whole task). A demonstration that cannot be that task (no
+  grip change, a grip that opens before it ever closed, a step over no known object, more steps than a
+  task may have, the steps of another task) is 422 with the cutter's reason code and message
+  (``task_kind=tower: no_grip_change: …``). Without ``task_kind`` the upload is the single grasp it has
+  always been.
 - :class:`UploadWorker` runs :func:`prepare` for a body over :data:`INLINE_BYTES` in one spawned process,
   started with the station and kept for its life (about 150 MB: numpy, MuJoCo, the codec). The parsing
   of 50 MB of CSV or the check of an NPZ holds the interpreter's lock for seconds in all; in a thread that
@@ -44,10 +52,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from common import codec
 from common.messages import JobRequest, TaskSettings
-from common.operator import Demonstration, scripted_demo
-from common.scene import resolve_object
-from common.vocabulary import OBJECT_KINDS, ObjectKindName
-from common.workspace import PoseError, check_pose
+from common.operator import Demonstration, scripted_demo, scripted_task_demo
+from common.scene import PADS, resolve_object
+from common.vocabulary import OBJECT_KINDS, TASKS, ObjectKindName, TaskName
+from common.workspace import RECORDING_SLACK, PoseError, check_pose, check_poses
 from input_station.demos import (
     DemoFormatError,
     DemoTooLarge,
@@ -56,6 +64,7 @@ from input_station.demos import (
     parse_csv,
     parse_npz,
 )
+from input_station.steps import TaskError, encode_task
 
 log = logging.getLogger(__name__)
 
@@ -214,6 +223,9 @@ class DemonstrationUpload(BaseModel):
     samples: Samples | None = None
     file: DemoFile | None = None
     task: dict[str, Any] | None = Field(None, description="TaskSettings fields overriding the defaults")
+    task_kind: TaskName | None = Field(
+        None, description="grasp, place or tower: cut the demonstration into the task's steps"
+    )
 
 
 @dataclass(frozen=True)
@@ -233,16 +245,16 @@ def prepare(
     task: dict[str, Any],
     poses: dict[str, list[float]],
     n_basis: int,
+    task_kind: str | None = None,
 ) -> Prepared:
     """One upload as an encoded JobRequest (or :class:`Refused`): ``task`` the default task settings
     (JSON), ``poses`` where the operator's local model has each object (the default ``object_pose``);
-    ``body`` the bytes or the file holding them."""
+    ``body`` the bytes or the file holding them; ``task_kind`` the query string's (for raw bodies)."""
     try:
         if isinstance(body, Path):
             body = body.read_bytes()
-        return _prepare(
-            content_type, body, object_kind, learner, TaskSettings.model_validate(task), poses, n_basis
-        )
+        settings = TaskSettings.model_validate(task)
+        return _prepare(content_type, body, object_kind, learner, settings, poses, n_basis, task_kind)
     except Refused:
         raise
     except Exception as exc:  # a parser bug must not be a 500, nor kill the worker; it is logged
@@ -258,28 +270,58 @@ def _prepare(
     base_task: TaskSettings,
     poses: dict[str, list[float]],
     n_basis: int,
+    task_kind: str | None = None,
 ) -> Prepared:
     ctype = content_type.split(";")[0].strip().lower()
     if ctype in ("text/csv", "application/x-npz", "application/octet-stream"):
+        kind = _task_kind(task_kind)
         demo = _parse_file("csv" if ctype == "text/csv" else "npz", body)
         task = _task({"learner": learner} if learner else None, base_task)
+        if kind is not None:
+            return _encode_task(demo, kind, task, poses, n_basis, f"upload:{ctype}")
         return _encode(demo, object_kind or "box", None, task, poses, n_basis, f"upload:{ctype}")
     if ctype == "multipart/form-data":
-        return _prepare_form(content_type, body, object_kind, learner, base_task, poses, n_basis)
+        return _prepare_form(content_type, body, object_kind, learner, base_task, poses, n_basis, task_kind)
     try:
         upload = DemonstrationUpload.model_validate_json(body or b"{}")
     except ValidationError as exc:
         raise Refused(422, f"bad upload: {_errors(exc)}") from None
-    demo, source = _demo_from(upload, poses)
+    kind = _task_kind(upload.task_kind or task_kind)
+    if kind is not None and upload.object_pose is not None:
+        raise Refused(
+            422,
+            "object_pose is for a single grasp; a task's steps are encoded against the local model's poses",
+        )
+    demo, source = _demo_from(upload, poses, kind)
     task = _task(upload.task, base_task)
+    if kind is not None:
+        return _encode_task(demo, kind, task, poses, n_basis, source)
     return _encode(demo, upload.object, upload.object_pose, task, poses, n_basis, source)
 
 
-def _demo_from(upload: DemonstrationUpload, poses: dict[str, list[float]]) -> tuple[Demonstration, str]:
+def _task_kind(value: str | None) -> str | None:
+    """``value`` as a registered task name (``None``: the single grasp of old), 422 otherwise."""
+    if value is None or value == "":
+        return None
+    if value not in TASKS.names():
+        raise Refused(422, f"task_kind must be one of {', '.join(TASKS.names())}, got {value[:40]!r}")
+    return value
+
+
+def _demo_from(
+    upload: DemonstrationUpload, poses: dict[str, list[float]], task_kind: str | None = None
+) -> tuple[Demonstration, str]:
     given = [name for name in ("scripted", "samples", "file") if getattr(upload, name) is not None]
     if len(given) != 1:
         raise Refused(422, f"give exactly one of scripted, samples or file (got {given or 'none'})")
     try:
+        if upload.scripted is not None and task_kind is not None:
+            s = upload.scripted
+            rng = np.random.default_rng(s.seed)
+            made = scripted_task_demo(
+                task_kind, _scene_poses(poses), target=upload.object, tremor=s.tremor, rng=rng, rate=s.rate
+            )
+            return made.demo, f"scripted:{task_kind}"
         if upload.scripted is not None:
             s = upload.scripted
             seen = poses[resolve_object(upload.object)] if upload.object_pose is None else upload.object_pose
@@ -337,9 +379,10 @@ def _prepare_form(
     base_task: TaskSettings,
     poses: dict[str, list[float]],
     n_basis: int,
+    task_kind: str | None = None,
 ) -> Prepared:
-    """A multipart form: the ``file`` part (CSV or NPZ), ``object`` and ``learner`` as fields or in the
-    query string."""
+    """A multipart form: the ``file`` part (CSV or NPZ), ``object``, ``learner`` and ``task_kind`` as
+    fields or in the query string."""
     try:
         parts = parse_multipart(body, content_type)
     except UploadError as exc:
@@ -355,8 +398,11 @@ def _prepare_form(
         raise Refused(422, f"object must be one of {', '.join(OBJECT_KINDS.names())}, got {kind[:40]!r}")
     chosen = fields.get("learner") or learner
     task = _task({"learner": chosen} if chosen else None, base_task)
+    steps = _task_kind(fields.get("task_kind") or task_kind)
     fmt = file_format(file.filename, file.content_type, file.data)
     demo = _parse_file(fmt, file.data)
+    if steps is not None:
+        return _encode_task(demo, steps, task, poses, n_basis, f"form:{fmt}")
     return _encode(demo, kind, None, task, poses, n_basis, f"form:{fmt}")
 
 
@@ -377,6 +423,35 @@ def _encode(
         raise Refused(422, str(exc)) from None
     try:
         request = encode_job(demo, kind, checked, task=task, n_basis=n_basis)
+    except (DemoFormatError, ValueError) as exc:
+        raise Refused(422, f"unusable demonstration: {exc}") from None
+    return Prepared(codec.encode(request, max_size=1 << 24), int(demo.times.size * 8 * 8), source)
+
+
+def _scene_poses(poses: dict[str, list[float]]) -> dict[str, Any]:
+    """Every scene body's pose for the cutter: the local model's objects, the pads where they stand (the
+    local model does not track the pads; they do not move)."""
+    return {name: PADS[name].default_pose for name in PADS} | dict(poses)
+
+
+def _encode_task(
+    demo: Demonstration,
+    task_kind: str,
+    task: TaskSettings,
+    poses: dict[str, list[float]],
+    n_basis: int,
+    source: str,
+) -> Prepared:
+    """The demonstration cut into ``task_kind``'s steps and encoded (``input_station.steps``): 422 with
+    the cutter's reason (``no_grip_change``, ``open_before_close``, ``unknown_reference``,
+    ``too_many_steps``, ...) when it cannot be that task."""
+    try:
+        check_poses("the demonstration's poses", demo.poses, workspace=True, slack=RECORDING_SLACK)
+        request = encode_task(demo, _scene_poses(poses), task_kind=task_kind, task=task, n_basis=n_basis)
+    except PoseError as exc:
+        raise Refused(422, f"unusable demonstration: {exc}") from None
+    except TaskError as exc:
+        raise Refused(422, f"not a {task_kind} task: {exc.reason}: {exc}") from None
     except (DemoFormatError, ValueError) as exc:
         raise Refused(422, f"unusable demonstration: {exc}") from None
     return Prepared(codec.encode(request, max_size=1 << 24), int(demo.times.size * 8 * 8), source)
@@ -425,10 +500,12 @@ class UploadWorker:
         task: TaskSettings,
         poses: dict[str, list[float]],
         n_basis: int,
+        task_kind: str | None = None,
     ) -> Prepared:
         """:func:`prepare` in the worker process, or here for a small body (:class:`Refused` as it
         raises it)."""
-        args = (content_type, body, object_kind, learner, task.model_dump(mode="json"), poses, n_basis)
+        settings = task.model_dump(mode="json")
+        args = (content_type, body, object_kind, learner, settings, poses, n_basis, task_kind)
         size = body.stat().st_size if isinstance(body, Path) else len(body)
         if size <= INLINE_BYTES:
             return prepare(*args)
