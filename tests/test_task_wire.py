@@ -107,6 +107,16 @@ def _bad_tasks(tower: m.JobRequest) -> list[tuple[str, dict[str, Any], str]]:
         ),
         ("not a stack", {"then": (t[0], t[1], _step(tower, 2, reference="cube1"))}, "not on 'cube2'"),
         ("steps of another task", {"task_kind": "place"}, "a place task has the steps grasp, place"),
+        (
+            "the hand opens twice",
+            {"then": (t[0], _step(tower, 1, kind="place", reference="cube2"), t[2])},
+            "opened at step 2 and never closed again",
+        ),
+        (
+            "the hand closes twice",
+            {"then": (_step(tower, 1, reference="cube1"), t[0], t[1], t[2])},
+            "still holds what step 1 grasped",
+        ),
         ("first object not named", {"object_name": None}, "names its first object"),
         ("first object of another kind", {"object_name": "box"}, "is a box, not a cube"),
     ]
@@ -168,3 +178,13 @@ def test_step_timing_converts_to_the_simulation_and_back() -> None:
     assert m.StepTiming.from_sim(sim) == wire
     with pytest.raises(ValueError, match="during the grip change"):
         sim.to_grasp()
+
+
+def test_the_avatar_checks_every_steps_poses_against_the_workspace(tower: m.JobRequest) -> None:
+    """A later step's reference pose off the table is refused naming that step (the first step's fields
+    are checked as a single grasp's are)."""
+    far = _step(tower, 1, reference_pose=(2.5, 0.0, 0.035, 0.0, 0.0, 0.0))
+    request = _with(tower, then=(tower.then[0], far, tower.then[2]))
+    got = parse_job_request(keys.job_request(request.job_id), codec.encode(request), max_size=MAX_SIZE)
+    assert not isinstance(got, Accepted)
+    assert got.reason == "bad_pose" and got.message.startswith("step 3's reference_pose"), got.message
