@@ -5,7 +5,7 @@ measured quantities."""
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import mujoco
 import numpy as np
@@ -13,7 +13,7 @@ import pytest
 
 from common import dmp, frames
 from common.operator import scripted_task_demo
-from common.scene import OBJECTS, PADS
+from common.scene import OBJECTS, PADS, Scene
 from common.sequence import (
     PLACE_TOLERANCE,
     TILT_LIMIT,
@@ -205,3 +205,85 @@ def test_bodies_are_moved_per_roll_out(world: TaskWorld) -> None:
         world.initial_state(None, {"cube3": OBJECTS["cube3"].default_pose})
     with pytest.raises(ValueError, match="names a body this world does not hold"):
         world.episode(Step("place", "cube1", StepTiming(), "cube2"), np.zeros((1, 5, 6)), 0.01, state)
+
+
+def _stack_record(scene: Scene, n: int = 12) -> np.ndarray:
+    """Recorded sensor data of one place of cube2 on cube1 that meets every criterion: held by the thumb
+    and a finger until the hand opens, no finger on it at the end, resting centred and upright on cube1's
+    top, not moving after the withdrawal, cube1 unmoved, no table force."""
+    data = np.zeros((1, n, scene.model.nsensordata))
+    cube1 = OBJECTS["cube1"].default_pose[:3]
+    for name, pos in (("cube1", cube1), ("cube2", cube1 + np.array([0.0, 0.0, 0.05]))):
+        a, q = scene.body_pos_adr[name], scene.body_quat_adr[name]
+        data[0, :, a : a + 3] = pos
+        data[0, :, q : q + 4] = [1.0, 0.0, 0.0, 0.0]
+    contact = scene.finger_contact_adr
+    data[0, : n // 3 + 1, contact[0]] = 1.0  # the thumb ...
+    data[0, : n // 3 + 1, contact[1]] = 1.0  # ... and a finger, until the hand opens
+    return data
+
+
+def test_a_place_succeeds_only_when_every_criterion_holds() -> None:
+    """Each of ALGORITHMS.md's conditions for a place, broken alone on recorded sensor data, fails the
+    place and shows in its own measured quantity."""
+    from common.sequence import _judge_place
+
+    with TaskWorld(["cube1", "cube2"]) as w:
+        scene = w.scene("cube2")
+    step = Step("place", "cube2", StepTiming(), "cube1")
+    n = 12
+    marks = (n // 3, 2 * n // 3)  # the last sample before the hand opens; the one when it has withdrawn
+    pos2, quat2 = scene.body_pos_adr["cube2"], scene.body_quat_adr["cube2"]
+    pos1 = scene.body_pos_adr["cube1"]
+
+    def judged(edit: Callable[[np.ndarray], None] | None = None) -> tuple[bool, dict[str, float]]:
+        data = _stack_record(scene, n)
+        if edit is not None:
+            edit(data)
+        ok, metrics = _judge_place(scene, step, data, marks)
+        return bool(ok[0]), {k: float(v[0]) for k, v in metrics.items()}
+
+    ok, m = judged()
+    assert ok and m["placement_error"] == pytest.approx(0.0, abs=1e-9) and m["on_support"] == 1.0
+
+    def off_centre(d: np.ndarray) -> None:
+        d[0, :, pos2] += 0.02  # 2 cm off the top centre, still on the cube's top face
+
+    def tilted(d: np.ndarray) -> None:
+        d[0, marks[1] :, quat2 : quat2 + 4] = frames.euler_to_quat(np.array([math.radians(20), 0.0, 0.0]))
+
+    def moving(d: np.ndarray) -> None:
+        d[0, marks[1] : -1, pos2] -= 0.01  # still sliding after the withdrawal: ends centred, 1 cm later
+
+    def knocked(d: np.ndarray) -> None:
+        d[0, 1:, pos1] += 0.03  # the support pushed 3 cm (the cube on it goes along)
+        d[0, 1:, pos2] += 0.03
+
+    def dropped(d: np.ndarray) -> None:
+        d[0, :, scene.finger_contact_adr[1:]] = 0.0  # only the thumb touched it: it was not held
+
+    def not_released(d: np.ndarray) -> None:
+        d[0, -1, scene.finger_contact_adr[2]] = 1.0  # a finger still on it at the end
+
+    def hovering(d: np.ndarray) -> None:
+        d[0, :, pos2 + 2] += 0.02  # 2 cm above cube1's top: not resting on it
+
+    def pressing(d: np.ndarray) -> None:
+        d[0, 3, scene.table_force_adr] = 1e3  # the hand pressed the table
+
+    for edit, measure, bad in (
+        (off_centre, "placement_error", PLACE_TOLERANCE),
+        (tilted, "tilt", TILT_LIMIT),
+        (moving, "drift", 0.005),
+        (knocked, "knocked", 0.5),
+        (dropped, "dropped", 0.5),
+        (not_released, "released", None),
+        (hovering, "on_support", None),
+        (pressing, "max_table_force", 100.0),
+    ):
+        ok, m = judged(edit)
+        assert not ok, edit.__name__
+        if bad is None:
+            assert m[measure] == 0.0, (edit.__name__, m)
+        else:
+            assert m[measure] > bad, (edit.__name__, m)
