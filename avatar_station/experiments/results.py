@@ -61,6 +61,14 @@ COLUMNS: tuple[str, ...] = (
     "support_shift",
     "dropped",
     "dmp_alone_placement_error",
+    "height_error",
+    "drift",
+    "on_support",
+    "knocked",
+    "lift",
+    "fingers",
+    "standing",
+    "end_placement_error",
 )
 """``status``: ``dmp_alone`` (update 0 grasped, no learning), ``learned`` (success after ``updates``
 learner updates), ``not_within_cap`` (no success within ``cap`` updates), ``unreachable`` (the DMP alone's
@@ -73,7 +81,12 @@ adds ``steps`` (how many), ``step_kinds``, and per step: whether the DMP alone s
 (``step_dmp_alone``, 1 or 0), whether the final plan did (``step_success``), the updates it took
 (``step_updates``), and the final plan's measured quantities: ``placement_error`` (m), ``tilt`` (rad),
 ``support_shift`` (m) and ``dropped`` (1 or 0) of every place (``nan`` for a grasp), and the DMP alone's
-``dmp_alone_placement_error``."""
+``dmp_alone_placement_error``; then the rest of what a place is judged on, ``height_error`` (m above where
+it would rest), ``drift`` (m moved after the withdrawal), ``on_support`` and ``knocked`` (1 or 0), what a
+grasp is judged on, ``lift`` (m) and ``fingers`` (in contact at the end; ``nan`` for a place), and at the
+task's end ``standing`` (every placed object still rests centred and upright on its support: the tower
+standing after the last release) with ``end_placement_error`` (m, per placement). A file from before
+these last columns reads them empty."""
 
 FLOAT_LISTS = frozenset(
     {
@@ -86,6 +99,13 @@ FLOAT_LISTS = frozenset(
         "support_shift",
         "dropped",
         "dmp_alone_placement_error",
+        "height_error",
+        "drift",
+        "on_support",
+        "knocked",
+        "lift",
+        "fingers",
+        "end_placement_error",
     }
 )
 TEXT_LISTS = frozenset({"step_kinds"})
@@ -102,7 +122,7 @@ _FLOAT = {
     "best_cost",
     "wall_time",
 }
-_BOOL = {"fixed_updates", "dmp_alone_success", "success"}
+_BOOL = {"fixed_updates", "dmp_alone_success", "success", "standing"}
 
 
 def _cell(value: Any) -> str:

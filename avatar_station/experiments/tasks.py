@@ -301,8 +301,8 @@ def _spec_columns(spec: RunSpec) -> Row:
 
 
 def _step_columns(plan: TaskPlan, alone: TaskPlan) -> Row:
-    def measure(name: str, of: TaskPlan = plan) -> list[float]:
-        return [float(s.result[name]) if s.step.kind == "place" else math.nan for s in of.steps]
+    def measure(name: str, of: TaskPlan = plan, kind: str = "place") -> list[float]:
+        return [float(s.result[name]) if s.step.kind == kind else math.nan for s in of.steps]
 
     return {
         "steps": len(plan.steps),
@@ -315,6 +315,14 @@ def _step_columns(plan: TaskPlan, alone: TaskPlan) -> Row:
         "support_shift": measure("support_shift"),
         "dropped": measure("dropped"),
         "dmp_alone_placement_error": measure("placement_error", alone),
+        "height_error": measure("height_error"),
+        "drift": measure("drift"),
+        "on_support": measure("on_support"),
+        "knocked": measure("knocked"),
+        "lift": measure("lift", kind="grasp"),
+        "fingers": measure("fingers_end", kind="grasp"),
+        "standing": all(bool(p["holds"]) for p in plan.placements),
+        "end_placement_error": [float(p["placement_error"]) for p in plan.placements],
     }
 
 
