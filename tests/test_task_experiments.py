@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from avatar_station.experiments.report import build_report
 from avatar_station.experiments.results import COLUMNS, ResultsStore
 from avatar_station.experiments.sweeps import RunSpec
 from avatar_station.experiments.tasks import (
@@ -95,6 +96,11 @@ def test_the_report_section_says_where_the_dmp_alone_fails(
     assert "perception error: the DMP alone succeeds at no value tried; it first fails at 3 cm" in text
     assert "PI^BB" in text and ("(1/1)" in text or "(0/1)" in text)
     assert section_task(rows, "tower") == []
+    # A folder of task sweeps only reports them alone (no grasp sections of sweeps it does not hold).
+    report = build_report(rows, {}, ["place.png"], [], delay=1.3, sections=section_task(rows, "place"))
+    assert report.startswith("# Tasks of several steps") and "## Task `place`" in report
+    assert "No shift sweep" not in report and "Where the DMP alone fails\n" not in report
+    assert "moon" not in report and "Sweep size **?**" not in report
 
 
 def test_a_results_file_from_before_the_task_columns_is_read_and_upgraded(tmp_path: Path) -> None:
@@ -147,6 +153,8 @@ def test_a_tiny_tower_sweep_through_the_command_line(tmp_path: Path) -> None:
     assert (out / "tower.png").read_bytes().startswith(PNG)
     report = (out / "report.md").read_text()
     assert "## Task `tower`" in report and "| error 3 cm | 0/1 |" in report
+    assert report.startswith("# Tasks of several steps")
+    assert not (out / "wall_time.png").exists()  # the grasp sweeps' figure, not drawn for tasks alone
     pictures = sorted((out / "grasps").glob("tower_*.png"))
     assert pictures and all(p.read_bytes().startswith(PNG) for p in pictures)
     again = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)

@@ -215,7 +215,8 @@ def write_outputs(folder: Path, rows: list[dict[str, Any]], meta: dict[str, Any]
         written.append(figures.shift_figure(rows, target, folder / f"shift_{target}.png"))  # type: ignore[arg-type]
     written.append(figures.uncertainty_figure(rows, folder / "uncertainty.png"))  # type: ignore[arg-type]
     written.append(figures.curve_figure(rows, folder / "curve.png"))  # type: ignore[arg-type]
-    written.append(figures.wall_time_figure(rows, delay, folder / "wall_time.png"))  # type: ignore[arg-type]
+    if any(r["sweep"] not in TASK_SWEEPS for r in rows):  # the grasp sweeps' adaptation times
+        written.append(figures.wall_time_figure(rows, delay, folder / "wall_time.png"))  # type: ignore[arg-type]
     for sweep in TASK_SWEEPS:
         written.append(task_figure(rows, sweep, folder / f"{sweep}.png"))  # type: ignore[arg-type]
     made = [p for p in written if p is not None]

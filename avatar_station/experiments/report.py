@@ -595,21 +595,31 @@ def build_report(
     shift = [r for r in rows if r["sweep"] == "shift"]
     unc = [r for r in rows if r["sweep"] == "uncertainty"]
     curve = [r for r in rows if r["sweep"] == "curve"]
-    out = ["# The paper's experiments on our scenes", "", *_header(rows, meta)]
-    out += section_dmp_alone(shift, unc)
-    out += section_updates(shift)
-    out += section_y_vs_x(shift)
-    out += section_cylinder(shift)
-    out += section_curve(curve)
-    out += section_uncertainty(unc)
-    out += section_wall_time(rows, delay, scenario)
-    out += list(sections)
+    if rows and not (shift or unc or curve):  # a folder of task sweeps only: their sections alone
+        out = [
+            "# Tasks of several steps on our scene",
+            "",
+            "Every number below is computed from `results.csv` in this folder (one row per run) by "
+            '`avatar_station/experiments/tasks.py`; success per step is ALGORITHMS.md\'s ("Several steps").',
+            "",
+            *sections,
+        ]
+    else:
+        out = ["# The paper's experiments on our scenes", "", *_header(rows, meta)]
+        out += section_dmp_alone(shift, unc)
+        out += section_updates(shift)
+        out += section_y_vs_x(shift)
+        out += section_cylinder(shift)
+        out += section_curve(curve)
+        out += section_uncertainty(unc)
+        out += section_wall_time(rows, delay, scenario)
+        out += list(sections)
     out += ["## Figures", "", *(f"![{Path(f).stem}]({f})" for f in figures)]
     if pictures:
         out += [
             "",
-            "Grasps of selected runs (`--render`; the DMP alone, then the learned policy, where the object "
-            "truly is):",
+            "Pictures of selected runs (`--render`; the DMP alone, then the learned policy, where the "
+            "objects truly are):",
             "",
             *(f"![{Path(p).stem}]({p})" for p in pictures),
         ]
