@@ -272,7 +272,9 @@ def scripted_task_demo(
     defaults = {"place": PLACE, "tower": TOWER}
     if task not in defaults:
         raise ValueError(f"unknown task {task!r}; expected grasp, place or tower")
-    chosen = tuple(defaults[task] if picks is None else (tuple(p) for p in picks))
+    chosen: tuple[tuple[str, str], ...] = tuple(
+        defaults[task] if picks is None else ((obj, support) for obj, support in picks)
+    )
     want = len(defaults[task])
     if len(chosen) != want:
         raise ValueError(f"a {task} demonstration has {want} pick(s), got {len(chosen)}")

@@ -198,7 +198,8 @@ GRASP_CLEARANCE = 0.022  # tool point height above the table in a top grasp
 def _check_registered() -> None:
     """The scene's objects and pads are the vocabulary's scene objects, with the same kinds (the wire
     validates the names a task refers to against the vocabulary, which cannot import this module)."""
-    for name, spec in (*OBJECTS.items(), *PADS.items()):
+    bodies: list[tuple[str, ObjectSpec | PadSpec]] = [*OBJECTS.items(), *PADS.items()]
+    for name, spec in bodies:
         entry = SCENE_OBJECTS.get(name)
         if entry is None or entry.kind != spec.kind:
             raise RuntimeError(

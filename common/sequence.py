@@ -482,7 +482,7 @@ def _judge_place(
     assert step.support is not None
     obj, support = step.obj, step.support
     contacts = sensordata[:, :, scene.finger_contact_adr] > 0
-    others = np.delete(contacts, THUMB, axis=-1).any(axis=-1)
+    others = np.asarray(np.delete(contacts, THUMB, axis=-1).any(axis=-1))
     held = contacts[:, before_open, THUMB] & others[:, before_open]
     released = ~contacts[:, -1, :].any(axis=-1)
     pos = _series(sensordata, scene.body_pos_adr[obj], 3)

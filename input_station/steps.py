@@ -68,7 +68,7 @@ RELEASE_DROP = 0.10  # m: a support's top is at most this far below the tool poi
 FOOTPRINT_MARGIN = 0.01  # m: beyond a body's half extents that still counts as over it
 RISE_SIDEWAYS = 0.01  # m: a rise ends where the hand has moved this far sideways
 MIN_RISE = 0.01  # m: a step's rise must be at least this (a grasp lifts, a place withdraws)
-STEP_KINDS_BY_CHANGE = {"close": "grasp", "open": "place"}
+STEP_KINDS_BY_CHANGE: dict[str, Literal["grasp", "place"]] = {"close": "grasp", "open": "place"}
 
 
 class TaskError(DemoFormatError):
