@@ -12,6 +12,8 @@ from pathlib import Path
 import pytest
 
 from avatar_station.demo import main
+from common.operator import scripted_task_demo
+from common.sequence import PLACE_TOLERANCE
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -41,6 +43,10 @@ def test_the_tower_is_built_at_the_demonstrated_poses(tmp_path: Path) -> None:
     assert end["cube3"][2] == pytest.approx(0.125, abs=3e-3) and end["cube2"][2] == pytest.approx(
         0.075, abs=3e-3
     )
+    # Where the operator left each cube at the end of the demonstration, within the place tolerance.
+    demonstrated = scripted_task_demo("tower").after
+    for cube in ("cube1", "cube2", "cube3"):
+        assert end[cube][:3] == pytest.approx(list(demonstrated[cube][:3]), abs=PLACE_TOLERANCE), cube
     data = target.read_bytes()  # the strip: the start and the end of each of the four steps
     width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
     assert data.startswith(b"\x89PNG") and (width, height) == (5 * 320 + 4 * 4, 240)
