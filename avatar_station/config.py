@@ -29,7 +29,17 @@
 
     [pipeline]
     max_attempts = 3                   # deployments per job (a failed one re-plans with what it taught)
-    replan_world = "true"              # where re-planning learns: the paper's stand-in for the robot
+    replan_mode = "belief"             # after a failed deployment: "belief" | "reperceive" | "robot"
+    belief_particles = 128             # pose hypotheses in the avatar's belief about the object
+    check_success = 0.25               # robust success: the plan grasps in this share of belief draws
+
+Re-plan modes (``avatar_station.replan``): ``belief`` explains the failed attempt's sensor record on the
+farm against every hypothesis, fuses a new perception and learns against the updated belief;
+``reperceive`` starts a new belief from a new perception only; ``robot`` learns with every roll-out
+executed on the robot itself, one at a time, inside the safety envelope (slow by design). The avatar
+never learns against the object's true pose: the paper's evaluation mode (``oracle``) exists only in
+``mmt-experiment belief``, and no config can select it. ``replan_world``, the setting that used to make
+re-planning learn against the true pose, is refused with a message saying what replaced it.
 
 A bad value stops start-up with a message naming the field (``common.settings``).
 """
@@ -43,7 +53,7 @@ from pydantic import AliasChoices, BaseModel, ConfigDict, Field, model_validator
 
 from avatar_station.farm.config import FarmConfig
 from common.service import HttpSettings
-from common.vocabulary import DEFAULT_SCENE, SceneName, WorldName
+from common.vocabulary import DEFAULT_SCENE, SceneName
 from common.workspace import TABLE_HALF
 from common.zenoh_config import AVATAR_ENDPOINT, ZenohSettings
 
@@ -89,12 +99,29 @@ class WorldSettings(BaseModel):
         return self
 
 
+ReplanMode = Literal["belief", "reperceive", "robot"]
+"""How the avatar re-plans after a failed deployment (module docstring; ``avatar_station.replan``)."""
+
+
 class PipelineSettings(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     max_attempts: Annotated[int, Field(ge=1, le=20)] = 3
     """Upper limit on deployments per job (a job may ask for fewer)."""
-    replan_world: WorldName = "true"
+    replan_mode: ReplanMode = "belief"
+    belief_particles: Annotated[int, Field(ge=8, le=1024)] = 128
+    """M, the pose hypotheses of the belief (each costs one farm roll-out when an attempt is explained)."""
+    check_draws: Annotated[int, Field(ge=1, le=64)] = 8
+    """Belief draws the noise-free plan is simulated against in the check (robust success)."""
+    check_success: Annotated[float, Field(gt=0.0, le=1.0)] = 0.25
+    """The share of those draws the plan must grasp in to count as a success in simulation. A quarter, so
+    that a first attempt can pass against a wide prior: the box's DMP decoded at the mean of a belief
+    with 2, 3, 4 cm stated grasps in 81 %, 58 %, 35 % of its hypotheses, the cylinder's in 48 %, 23 %,
+    10 % (48 draws each), and learning against a symmetric belief does not raise that much (no grasp is
+    robust to a spread wider than the object's tolerance). Such a plan is deployed, fails or not, and the
+    evidence narrows the belief; against a narrowed belief the same share is met at once."""
+    robot_max_updates: Annotated[int, Field(ge=1, le=200)] = 10
+    """``robot`` mode: learner updates on the robot per re-plan (each executes its roll-outs there)."""
     replan_learn_goal: bool = Field(
         default=True, validation_alias=AliasChoices("replan_learn_goal", "replan_goal_learning")
     )
@@ -103,6 +130,26 @@ class PipelineSettings(BaseModel):
     replan_max_updates: Annotated[int, Field(ge=1, le=1000)] = 100
     world_interval: Annotated[float, Field(gt=0.0, le=3600.0)] = 5.0
     """Seconds between WorldState publications (one is also sent after every perception)."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_oracle(cls, data: object) -> object:
+        """``replan_world`` is gone (it could make re-planning learn against the true pose); say so and
+        what replaced it, and refuse the oracle by name."""
+        if isinstance(data, dict):
+            if "replan_world" in data:
+                raise ValueError(
+                    f"pipeline.replan_world ({data['replan_world']!r}) was removed: the avatar no longer "
+                    "re-plans against the object's true pose; set pipeline.replan_mode to 'belief' (the "
+                    "default), 'reperceive' or 'robot'"
+                )
+            if data.get("replan_mode") in ("oracle", "true"):
+                raise ValueError(
+                    f"pipeline.replan_mode {data['replan_mode']!r} reads the object's true pose, which the "
+                    "avatar cannot know: it exists only as mmt-experiment belief's 'oracle' mode; choose "
+                    "'belief', 'reperceive' or 'robot'"
+                )
+        return data
 
 
 class AvatarConfig(BaseModel):

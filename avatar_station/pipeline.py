@@ -1,30 +1,38 @@
-"""The pipeline of one job (DESIGN §2, steps 4–8): perceive, decode, check, learn, guard, deploy, re-plan.
+"""The pipeline of one job (DESIGN §2, steps 4–8): perceive, believe, check, learn, guard, deploy, re-plan.
 
 :meth:`Pipeline._run` reads as these steps, one method each:
 
-1. **Perceive** (:meth:`~Pipeline._perceive`): the robot interface reports where the object is now
-   (``planning``). The perceived pose (and, in simulation, the true one) is stored before anything uses
-   it, so a restarted avatar plans against the same world.
-2. **Decode and check** (:meth:`~Pipeline._first_check`, :meth:`~Pipeline._grasp_setup`,
-   :meth:`~Pipeline._plan`): the DMP is rolled out from the hand's pose with its goal moved with the
-   object. The first check answers at once (a ``first_check`` event, timed ``first_check_at``): that one
-   roll-out on the farm with the object where it is perceived and the safety envelope's verdict on it,
-   before anything else runs. Then the learning loop's update 0 checks it as learning judges a plan
-   (``simulating``).
+1. **Perceive** (:meth:`~Pipeline._perceive`): the robot interface reports where it sees the object and
+   how sure it is (a :class:`~avatar_station.robot.Perception`); the avatar's knowledge of the object is
+   the prior :class:`~avatar_station.belief.Belief` made from it (``belief-0``), stored (``planning``)
+   before anything uses it, so a restarted avatar plans against the same belief. The avatar never asks
+   where the object truly is: only the robot knows (DESIGN §9).
+2. **Decode and check** (:meth:`~Pipeline._plan`): the DMP is rolled out from the hand's pose with its
+   goal moved to the belief's mean and simulated on the farm against draws from the belief
+   (``simulating``: update 0 of the learning loop; robust success: a grasp in ``check_success`` of the
+   draws). Its verdict is the job's ``dmp_only_success``.
+   The first check answers at once (:meth:`~Pipeline._first_check`, a ``first_check`` event, timed
+   ``first_check_at``): the decoded DMP's one roll-out on the farm with the object at the perceived pose
+   (the prior's mean) and the safety envelope's verdict on it, before the learning loop starts.
 3. **Learn** if that fails (``learning``, still :meth:`~Pipeline._plan`): the learning loop on the farm
-   in the attempt's world; every update is checkpointed and published. The plan is recorded as the job's
-   next attempt (:meth:`~Pipeline._record_plan`).
+   in the ``belief`` world; every update is checkpointed and published. The plan is recorded as the job's
+   next attempt with the belief it planned against (:meth:`~Pipeline._record_plan`).
    A grasp out of the arm's reach is not learned: the job fails at once as ``out of reach``, with the
    IK residual (:mod:`avatar_station.reach`).
 4. **Guard** (:meth:`~Pipeline._guard`): the trajectory to deploy must pass the safety envelope.
-5. **Deploy** (``deploying``, :meth:`~Pipeline._deploy`) on the robot. A failed deployment is not the
-   end (:meth:`~Pipeline._replan`): the next attempt learns in the re-plan world (by default ``true``,
-   the paper's stand-in for learning on the robot), starting from the policy that failed, until the
-   job's attempts run out (:meth:`~Pipeline._finish`).
+5. **Deploy** (``deploying``, :meth:`~Pipeline._deploy`) on the robot, which returns the outcome and the
+   sensor record of the execution. A failed deployment is not the end (:meth:`~Pipeline._replan`): the
+   robot looks again and the belief is renewed as ``pipeline.replan_mode`` says (``belief``: the record
+   explained on the farm against every hypothesis and fused with the new look; ``reperceive``: the new
+   look alone; ``robot``: the new look, and the next plan learned with its roll-outs executed on the
+   robot; :mod:`avatar_station.replan`), stored as the next attempt's (``belief-<n>``) and told in the
+   attempt's ``belief_update`` and a ``belief_update`` event; then the next attempt plans from it, until
+   the job's attempts run out (:meth:`~Pipeline._finish`).
 
 Every change is written to the job store and then announced through ``notify`` (the daemon publishes it
 on the downlink). A job left unfinished by a crash resumes from its last completed update: the loop's
-state is checkpointed after every update and restored bit for bit.
+state is checkpointed after every update and restored bit for bit, and every belief is stored before it
+is used.
 """
 
 from __future__ import annotations
@@ -34,16 +42,30 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from avatar_station.belief import Belief
 from avatar_station.config import FarmSettings, PipelineSettings, WorldSettings
+from avatar_station.evidence import SensorRecord
 from avatar_station.farm import Evaluator, open_evaluator
-from avatar_station.grasp_task import GraspLearning, GraspPlan, GraspSetup, PerceptionUncertainty, learn_grasp
+from avatar_station.grasp_task import GraspPlan, GraspSetup, decode, learn_grasp
 from avatar_station.learning import LearningLoop, UpdateReport
 from avatar_station.reach import check_job
+from avatar_station.replan import (
+    PRIOR,
+    ROBOT_WORLD,
+    ReplanSettings,
+    RobotEvaluator,
+    attempt_learning,
+    attempt_setup,
+    belief_view,
+    explainer,
+    prior_belief,
+    renew_belief,
+)
 from avatar_station.robot import RobotInterface
 from avatar_station.safety import SafetyReport, check_deployment
 from avatar_station.store import JobRecord, JobStore
@@ -52,6 +74,8 @@ from common.dmp import Dmp
 from common.messages import JobRequest
 from common.records import (
     Attempt,
+    BeliefUpdate,
+    BeliefView,
     DeploymentFailed,
     DeploymentOutcome,
     FarmView,
@@ -127,7 +151,22 @@ class Pipeline:
         self.running: str | None = None
         self._stop: _Stop | None = None
         self._lock = threading.Lock()
-        self._stats = {"jobs_run_total": 0, "updates_total": 0, "rollouts_total": 0, "deployments_total": 0}
+        self._stats = {
+            "jobs_run_total": 0,
+            "updates_total": 0,
+            "rollouts_total": 0,
+            "deployments_total": 0,
+            "robot_rollouts_total": 0,
+        }
+        self.replan = ReplanSettings(
+            mode=settings.replan_mode,
+            particles=settings.belief_particles,
+            check_draws=settings.check_draws,
+            check_success=settings.check_success,
+            learn_goal=settings.replan_learn_goal,
+            max_updates=settings.replan_max_updates,
+            robot_max_updates=settings.robot_max_updates,
+        )
 
     def start(self) -> Pipeline:
         if self.evaluator is None:  # the farm simulates the world's scene
@@ -210,8 +249,9 @@ class Pipeline:
         setup = self._grasp_setup(rec, job)
         attempts = list(rec.summary.attempts)
         max_attempts = min(job.request.task.max_attempts, self.settings.max_attempts)
-        reach = check_job(self.world.scene, job.received, setup)  # an unreachable grasp is not learned
-        if not reach.ok:
+        belief = self._belief(job, rec, len(attempts))
+        reach = check_job(self.world.scene, job.received, attempt_setup(setup, belief))
+        if not reach.ok:  # an unreachable grasp is not learned
             self._finish(
                 job,
                 JobState.FAILED,
@@ -223,14 +263,16 @@ class Pipeline:
             )
             return
         while len(attempts) < max_attempts:
-            plan = self._plan(job, setup, attempts)
-            attempt, timings = self._record_plan(job, plan, len(attempts))
+            belief = self._belief(job, rec, len(attempts))
+            plan, executions = self._plan(job, setup, attempts, belief)
+            attempt, timings = self._record_plan(job, plan, len(attempts), belief, executions)
             attempt, safety = self._guard(job, plan, attempt)
             if not plan.succeeded:
                 n = plan.updates
                 refused = "" if safety.ok else f"; the safety envelope would refuse its plan: {safety.reason}"
                 error = (
-                    f"no successful grasp in simulation within {n} updates in the {plan.world} world{refused}"
+                    f"no successful grasp in simulation within {n} updates in the {attempt.world} "
+                    f"world{refused}"
                 )
                 self._finish(job, JobState.FAILED, [*attempts, attempt], timings, error=error)
                 return
@@ -238,13 +280,13 @@ class Pipeline:
                 error = f"the safety envelope rejected the trajectory: {safety.reason}"
                 self._finish(job, JobState.FAILED, [*attempts, attempt], timings, error=error)
                 return
-            attempt, rec = self._deploy(job, plan, attempts, attempt, timings)
-            attempts.append(attempt)
+            attempt, rec, record = self._deploy(job, plan, attempts, attempt, timings)
             timings = self._timings(rec, deployed_at=self.clock())
             self.store.clear_checkpoint(job.job_id)
             deployed = attempt.deployment
             assert deployed is not None, "a deployed attempt records its outcome"
             if deployed.success:
+                attempts.append(attempt)
                 lifted = deployed.lift >= LIFT_SUCCESS
                 self._finish(
                     job,
@@ -257,7 +299,8 @@ class Pipeline:
                     lift=deployed.lift,
                 )
                 return
-            rec = self._replan(job, attempts, timings)
+            attempt, rec = self._replan(job, rec, attempts, attempt, timings, belief, plan, record)
+            attempts.append(attempt)
         error = f"the grasp failed on the robot in all {max_attempts} attempt(s)"
         self._finish(job, JobState.FAILED, attempts, self._timings(rec), error=error)
 
@@ -270,34 +313,37 @@ class Pipeline:
         return _Job(job_id, request, request.dmp.to_dmp(), request.grasp.to_sim())
 
     def _perceive(self, rec: JobRecord, job: _Job) -> JobRecord:
-        """Perceive: where the object and the hand are now; stored (``planning``) before anything uses
-        it."""
+        """Perceive: where the object and the hand are now, as the robot reports them, and the prior
+        belief made from that perception (stored, ``planning``, before anything uses it)."""
         # The (simulated) world's part of the job happens again on a resumed job: it is deterministic,
         # and a restarted avatar's world must be the one the job was planned against.
-        request, received = job.request, job.received
+        request = job.request
         self.robot.begin_job(job.target, request.object_pose)
         if rec.summary.perceived_pose is not None:
             return rec
-        perceived = self.robot.perceive(job.target).pose
-        true_pose = getattr(self.robot, "true_pose", None)  # an oracle: the no-oracle work removes it
-        true = true_pose(job.target) if callable(true_pose) else None
+        seen = self.robot.perceive(job.target)
         hand = self.robot.hand_pose()
-        _, goal = received.retarget(request.object_pose, perceived, start=hand)
+        belief = prior_belief(
+            seen.pose, seen.position_std, seen.yaw_std, [request.task.seed, 0], self.replan.particles
+        )
+        self.store.put_artifact(job.job_id, "belief-0", belief.to_plain())
+        setup = attempt_setup(self._setup(job, seen.pose, hand), belief)
         now = self.clock()
         return self._change(
             rec.job_id,
             state=JobState.PLANNING,
-            perceived_pose=_floats(perceived),
-            true_pose=None if true is None else _floats(true),
+            perceived_pose=_floats(seen.pose),
+            perception_std=[float(seen.position_std), float(seen.yaw_std), float(seen.correlation)],
+            replan_mode=self.replan.mode,
+            belief=BeliefView.model_validate(belief_view(belief)),
             hand_start=_floats(hand),
-            decoded_goal=_floats(goal),
+            decoded_goal=_floats(decode(job.received, setup).goal),
             timings=self._timings(rec, planning_at=now),
         )
 
     def _first_check(self, rec: JobRecord, job: _Job) -> JobRecord:
         """The first check, announced at once (``first_check``): the DMP decoded from the stored
-        perception, one roll-out on the farm at the perceived pose and the envelope. Then the simulated
-        robot's own verdict on the DMP alone (``dmp_only_success``, a dry run only a simulation has).
+        perception, one roll-out on the farm at the perceived pose and the envelope.
         Skipped on a resumed job that has it already."""
         s = rec.summary
         if s.first_check is not None or s.perceived_pose is None or s.hand_start is None:
@@ -315,55 +361,61 @@ class Pipeline:
             deployable=safety.ok,
             reason=safety.reason or None,
         )
-        rec = self._change(
+        return self._change(
             rec.job_id,
             kind="first_check",
             event=check,
             first_check=check,
             timings=self._timings(rec, first_check_at=self.clock()),
         )
-        dry_run = getattr(self.robot, "dry_run", None)
-        if not callable(dry_run):
-            return rec
-        dmp_only = bool(dry_run(reach, decoded.dt, job.timing, job.target).success)
-        return self.store.update(rec.job_id, dmp_only_success=dmp_only)
+
+    def _setup(self, job: _Job, perceived: Any, hand: Any) -> GraspSetup:
+        return GraspSetup(
+            target=job.target,
+            hand_start=np.asarray(hand, dtype=float),
+            demo_object_pose=np.asarray(job.request.object_pose),
+            perceived_pose=np.asarray(perceived, dtype=float),
+            timing=job.timing,
+        )
 
     def _grasp_setup(self, rec: JobRecord, job: _Job) -> GraspSetup:
         """What decoding the DMP needs, from the stored perception: the hand's start, the object's pose at
-        demonstration time and now, the timing, and how uncertain the perception is."""
+        demonstration time and as first perceived, and the timing (each attempt's belief adds the rest)."""
         s = rec.summary
-        return GraspSetup(
-            target=job.target,
-            hand_start=np.asarray(s.hand_start),
-            demo_object_pose=np.asarray(job.request.object_pose),
-            perceived_pose=np.asarray(s.perceived_pose),
-            timing=job.timing,
-            true_pose=None if s.true_pose is None else np.asarray(s.true_pose),
-            uncertainty=PerceptionUncertainty(position=self.world.uncertainty),
+        return self._setup(job, s.perceived_pose, s.hand_start)
+
+    def _belief(self, job: _Job, rec: JobRecord, attempt: int) -> Belief:
+        """The belief attempt ``attempt`` plans against: stored when it was made (``belief-<attempt>``).
+        A job interrupted between a failed deployment and its renewed belief plans from the last stored
+        one."""
+        for k in range(attempt, -1, -1):
+            data = self.store.artifact(job.job_id, f"belief-{k}")
+            if data is not None:
+                return Belief.from_plain(data)
+        s = rec.summary  # a job stored before beliefs were: the prior from its perception
+        std = s.perception_std or [self.world.uncertainty, 0.0, 0.0]
+        return prior_belief(
+            s.perceived_pose, std[0], std[1], [job.request.task.seed, 0], self.replan.particles
         )
 
-    def _plan(self, job: _Job, setup: GraspSetup, attempts: list[Attempt]) -> GraspPlan:
-        """Decode, check and learn (``simulating``, then ``learning``): the next attempt's plan on the farm.
+    def _plan(
+        self, job: _Job, setup: GraspSetup, attempts: list[Attempt], belief: Belief
+    ) -> tuple[GraspPlan, int]:
+        """Decode, check and learn (``simulating``, then ``learning``): the next attempt's plan, and how
+        many roll-outs learning executed on the robot (``robot`` mode's re-plans; 0 otherwise).
 
-        The first attempt decodes the received DMP and learns as the job asks; a later one starts from the
-        policy that failed on the robot (already decoded) and learns in the re-plan world. A checkpoint of
-        this attempt (a restarted avatar) is resumed.
+        Every attempt decodes the received DMP for the belief's mean and learns against the belief
+        (``avatar_station.replan``); a re-plan in ``robot`` mode learns with its roll-outs executed on the
+        robot. A checkpoint of this attempt (a restarted avatar) is resumed.
         """
         job_id, attempt = job.job_id, len(attempts)
-        if attempt == 0:
-            base, plan_setup = job.received, setup
-            learning = GraspLearning.from_task(job.request.task)
-        else:
-            last = self.store.artifact(job_id, f"policy-{attempt - 1}")
-            assert last is not None, "every finished attempt stores its policy"
-            base = replace(Dmp.from_arrays(last), start=setup.hand_start)
-            plan_setup = replace(setup, demo_object_pose=setup.perceived_pose)  # already decoded
-            learning = GraspLearning.from_task(
-                job.request.task,
-                world=self.settings.replan_world,
-                learn_goal=self.settings.replan_learn_goal,
-                max_updates=self.settings.replan_max_updates,
-            )
+        learning = attempt_learning(job.request.task, attempt, self.replan)
+        evaluator: Evaluator = self._farm
+        on_robot = attempt > 0 and self.replan.mode == "robot"
+        robot = RobotEvaluator(self._execute_rollout(job)) if on_robot else None
+        if robot is not None:
+            evaluator = robot
+        world = ROBOT_WORLD if on_robot else learning.world
         checkpoint = self.store.load_checkpoint(job_id)
         state = checkpoint["loop"] if checkpoint and checkpoint.get("attempt") == attempt else None
         if state is not None:
@@ -375,23 +427,43 @@ class Pipeline:
             "costs": [c for a in attempts for c in a.costs],
             "best_cost": min((a.best_cost for a in attempts if a.best_cost is not None), default=None),
         }
-        progress = self._progress(job_id, attempt, learning.world, before)
-        return learn_grasp(
-            base,
-            plan_setup,
-            self._farm,
+        progress = self._progress(job_id, attempt, world, before)
+        plan = learn_grasp(
+            job.received,
+            attempt_setup(setup, belief),
+            evaluator,
             learning,
             seed=job.request.task.seed + 1000 * attempt,
             progress=progress,
             state=state,
         )
+        return plan, 0 if robot is None else robot.executions
 
-    def _record_plan(self, job: _Job, plan: GraspPlan, attempt: int) -> tuple[Attempt, Timings]:
-        """Record the attempt's plan: its summary, and its policy (the ``policy-<attempt>`` artifact the
-        next attempt and the renderer start from)."""
+    def _execute_rollout(self, job: _Job) -> Callable[[Any, float, GraspTiming, str], Any]:
+        """One learning roll-out executed on the robot (``robot`` mode), counted as a deployment."""
+
+        def execute(reach: Any, dt: float, timing: GraspTiming, target: str) -> Any:
+            outcome = self.robot.execute(reach, dt, timing, target)
+            with self._lock:
+                self._stats["deployments_total"] += 1
+                self._stats["robot_rollouts_total"] += 1
+            return outcome
+
+        return execute
+
+    def _record_plan(
+        self, job: _Job, plan: GraspPlan, attempt: int, belief: Belief, executions: int
+    ) -> tuple[Attempt, Timings]:
+        """Record the attempt's plan: its summary (with the belief it planned against), and its policy
+        (the ``policy-<attempt>`` artifact the renderer starts from)."""
+        mode = PRIOR if attempt == 0 else self.replan.mode
+        on_robot = attempt > 0 and self.replan.mode == "robot"
         record = Attempt(
             attempt=attempt,
-            world=plan.world,
+            world=ROBOT_WORLD if on_robot else plan.world,
+            mode=mode,
+            belief=BeliefView.model_validate(belief_view(belief)),
+            robot_executions=executions,
             updates=plan.updates,
             succeeded_in_simulation=plan.succeeded,
             best_cost=float(plan.result.history[-1].best_cost) if plan.result.history else None,
@@ -402,6 +474,8 @@ class Pipeline:
         self.store.put_artifact(job.job_id, f"policy-{attempt}", _dmp_json(plan.policy_dmp))
         rec = self.store.get(job.job_id)  # the learning updates have changed it
         assert rec is not None, "a running job stays in the store"
+        if attempt == 0 and plan.result.history:  # the farm's verdict on the DMP alone (update 0)
+            rec = self._change(job.job_id, dmp_only_success=bool(plan.result.history[0].success))
         return record, self._timings(rec, plan_ready_at=self.clock())
 
     def _guard(self, job: _Job, plan: GraspPlan, attempt: Attempt) -> tuple[Attempt, SafetyReport]:
@@ -411,43 +485,88 @@ class Pipeline:
 
     def _deploy(
         self, job: _Job, plan: GraspPlan, attempts: list[Attempt], attempt: Attempt, timings: Timings
-    ) -> tuple[Attempt, JobRecord]:
-        """Deploy (``deploying``) the planned trajectory on the robot; the attempt with its outcome."""
+    ) -> tuple[Attempt, JobRecord, SensorRecord | None]:
+        """Deploy (``deploying``) the planned trajectory on the robot; the attempt with its outcome, and
+        the sensor record of the execution (stored as ``record-<attempt>``)."""
         rec = self._change(
             job.job_id, state=JobState.DEPLOYING, attempts=[*attempts, attempt], timings=timings
         )
         outcome = self.robot.execute(plan.trajectory, plan.dmp.dt, job.timing, job.target)
         with self._lock:
             self._stats["deployments_total"] += 1
+        if outcome.record is not None:
+            self.store.put_artifact(job.job_id, f"record-{attempt.attempt}", outcome.record.to_plain())
         deployed = DeploymentOutcome(
             success=outcome.success,
             fingers=outcome.fingers,
             lift=outcome.lift,
             max_table_force=outcome.max_table_force,
         )
-        return attempt.model_copy(update={"deployment": deployed}), rec
+        return attempt.model_copy(update={"deployment": deployed}), rec, outcome.record
 
-    def _replan(self, job: _Job, attempts: list[Attempt], timings: Timings) -> JobRecord:
-        """Re-plan after a deployment that did not grasp: record the failure; the next attempt learns
-        from the policy that failed."""
-        last = attempts[-1]
-        deployed = last.deployment
+    def _replan(
+        self,
+        job: _Job,
+        rec: JobRecord,
+        attempts: list[Attempt],
+        attempt: Attempt,
+        timings: Timings,
+        belief: Belief,
+        plan: GraspPlan,
+        record: SensorRecord | None,
+    ) -> tuple[Attempt, JobRecord]:
+        """After a deployment that did not grasp: look again, renew the belief as the re-plan mode says
+        (``avatar_station.replan.renew_belief``; in ``belief`` mode the sensor record is explained on the
+        farm), store it as the next attempt's (``belief-<attempt + 1>``) and record the story."""
+        deployed = attempt.deployment
         assert deployed is not None, "only a deployed attempt is re-planned"
+        k = attempt.attempt
         log.info(
-            "job %s: deployment %d failed on the robot (%d fingers); re-planning",
+            "job %s: deployment %d failed on the robot (%d fingers); re-planning (%s)",
             job.job_id,
-            last.attempt + 1,
+            k + 1,
             deployed.fingers,
+            self.replan.mode,
         )
-        return self._change(
+        self._change(
             job.job_id,
             kind="deployment_failed",
-            attempts=attempts,
+            attempts=[*attempts, attempt],
             timings=timings,
             fingers=deployed.fingers,
             lift=deployed.lift,
-            event=DeploymentFailed(attempt=last.attempt, fingers=deployed.fingers, lift=deployed.lift),
+            event=DeploymentFailed(attempt=k, fingers=deployed.fingers, lift=deployed.lift),
         )
+        seen = self.robot.perceive(job.target)
+        previous = rec.summary.perceived_pose
+        for earlier in reversed(attempts):
+            if earlier.belief_update is not None and earlier.belief_update.perception is not None:
+                previous = earlier.belief_update.perception
+                break
+        renewal = renew_belief(
+            self.replan.mode,
+            belief,
+            perception=seen.pose,
+            position_std=seen.position_std,
+            yaw_std=seen.yaw_std,
+            correlation=seen.correlation,
+            previous=np.asarray(previous, dtype=float),
+            record=record,
+            explain=explainer(self._farm, job.target, plan.trajectory, plan.dmp.dt, job.timing),
+            seed=[job.request.task.seed, k + 1, 1],
+            settings=self.replan,
+        )
+        self.store.put_artifact(job.job_id, f"belief-{k + 1}", renewal.belief.to_plain())
+        update = BeliefUpdate.model_validate({"attempt": k, **renewal.story})
+        attempt = attempt.model_copy(update={"belief_update": update})
+        rec = self._change(
+            job.job_id,
+            kind="belief_update",
+            attempts=[*attempts, attempt],
+            belief=BeliefView.model_validate(belief_view(renewal.belief)),
+            event=update,
+        )
+        return attempt, rec
 
     def _progress(
         self, job_id: str, attempt: int, world: str, before: dict[str, Any]

@@ -2,10 +2,10 @@
 
 What is drawn: the job's last planned trajectory, i.e. the policy of its last finished planning attempt
 (the store's ``policy-<attempt>`` artifact, a DMP whose start is the hand's), executed after the job's
-grasp timing with the object where it truly is (the ``true_pose`` the simulated world reported) or, on a
-robot that cannot know that, where it was perceived. When that attempt was deployed, this is the
-deployed grasp, re-simulated: physics is deterministic, so it is the roll-out the robot ran in the
-simulated world. The picture is a strip of five moments (:func:`common.render.grasp_strip`).
+grasp timing with the object where the avatar believed it to be when it planned that attempt (the mean
+of the attempt's belief; the first perception for a job stored before beliefs were). The avatar does not
+know where the object truly is (DESIGN §9), so the picture shows the grasp as planned, not as it went on
+the robot. The picture is a strip of five moments (:func:`common.render.grasp_strip`).
 
 Where it is drawn: in a child process (``python -m avatar_station.render``, the job's data as JSON on
 stdin, the PNG on stdout) started with ``MUJOCO_GL`` set (default ``egl``), because the GL backend is
@@ -105,7 +105,10 @@ def job_render_input(store: JobStore, job_id: str, scene: str) -> RenderInput:
     if policy is None or data is None:
         raise NoTrajectory(f"job {job_id} has no planned trajectory yet (state {rec.state})")
     request = codec.decode(data, expect=JobRequest, max_size=max(len(data), 1))
-    pose = rec.summary.true_pose or rec.summary.perceived_pose or list(request.object_pose)
+    planned = attempts[attempt].belief if 0 <= attempt < len(attempts) else rec.summary.belief
+    pose = (planned.mean if planned is not None and planned.mean else None) or (
+        rec.summary.perceived_pose or list(request.object_pose)
+    )
     deployed = attempt < len(attempts) and attempts[attempt].deployment is not None
     return RenderInput(
         target=request.object_kind,

@@ -121,12 +121,63 @@ class FirstCheck(Record):
     reason: str | None = None
 
 
+class BeliefView(Record):
+    """The avatar's belief about the target object at a glance (``avatar_station.belief.Belief.summary``):
+    its weighted mean pose (6-D), the standard deviations of x, y (m) and yaw (rad), the horizontal
+    spread ``sqrt(σx² + σy²)`` (m), the effective sample size and the number of hypotheses."""
+
+    mean: list[float] = Field(default_factory=list)
+    std: list[float] = Field(default_factory=list)
+    position_spread: float = 0.0
+    ess: float = 0.0
+    particles: int = 0
+
+
+class Evidence(Record):
+    """What the robot measured during a failed deployment (``avatar_station.evidence.SensorRecord``):
+    per finger, when it first touched the object (seconds from the start; ``None``: never), where the hand
+    was at the first touch, the measured lift, and the grasp as the robot could tell."""
+
+    onsets: dict[str, float | None] = Field(default_factory=dict)
+    hand_at_contact: list[float] | None = None
+    lift: float = 0.0
+    success: bool = False
+
+
+class BeliefUpdate(Record):
+    """How a failed attempt changed the belief, as the re-plan mode did it: ``belief`` (the sensor record
+    explained on the farm against every hypothesis, then a new perception), ``reperceive`` and ``robot``
+    (a new belief from a new perception only). ``after_contacts`` and ``ess_contacts``: right after the
+    contact evidence; ``consistent``: hypotheses whose predicted contacts were exactly the measured ones;
+    ``predicted_push``: the weighted mean push (m) the farm predicted; ``reset``: the new perception was
+    explained by no hypothesis and restarted the belief there. Also the kind ``belief_update`` event."""
+
+    attempt: int
+    mode: str
+    before: BeliefView | None = None
+    after_contacts: BeliefView | None = None
+    after: BeliefView | None = None
+    ess_contacts: float | None = None
+    resampled: bool = False
+    reset: bool = False
+    consistent: int | None = None
+    predicted_push: float | None = None
+    tipped: float | None = None
+    evidence: Evidence | None = None
+    perception: list[float] | None = None
+
+
 class Attempt(Record):
-    """One planning attempt of a job: where it learned, how long, the policy's goal and its costs per
-    update, the safety check and (if it got that far) the deployment."""
+    """One planning attempt of a job: how its belief came to be (``mode``: ``prior`` for the first, else
+    the re-plan mode) and what it said (``belief``), where it learned, how long, the policy's goal and its
+    costs per update, roll-outs executed on the robot while learning (``robot`` mode), the safety check,
+    (if it got that far) the deployment, and, when that failed, how the belief was updated from it."""
 
     attempt: int
     world: str
+    mode: str | None = None
+    belief: BeliefView | None = None
+    robot_executions: int = 0
     updates: int = 0
     succeeded_in_simulation: bool = False
     best_cost: float | None = None
@@ -135,6 +186,7 @@ class Attempt(Record):
     costs: list[float] = Field(default_factory=list)
     safety: SafetyCheck | None = None
     deployment: DeploymentOutcome | None = None
+    belief_update: BeliefUpdate | None = None
 
 
 # ---------------------------------------------------------------------------------------------- events
@@ -190,12 +242,19 @@ class JobSummary(Record):
     """The machine-readable reason of a rejection (the codec's or the intake's)."""
     # Perception and decoding.
     perceived_pose: list[float] | None = None
-    true_pose: list[float] | None = None
-    """Where the object truly is, when the (simulated) world can say."""
+    """The first perception of the target object (what the prior belief was made from)."""
+    perception_std: list[float] | None = None
+    """The spread the robot's driver stated for it: position (m, per axis), yaw (rad), and the share of
+    the error that persists between looks."""
+    replan_mode: str | None = None
+    """How this job re-plans after a failed deployment (the avatar's ``pipeline.replan_mode``)."""
+    belief: BeliefView | None = None
+    """The avatar's belief about the target object now."""
     hand_start: list[float] | None = None
     decoded_goal: list[float] | None = None
     dmp_only_success: bool | None = None
-    """Whether the decoded DMP alone grasps on the robot (a dry run, when the robot can do one)."""
+    """Whether the decoded DMP alone passed the first check: the farm's verdict at update 0, against the
+    prior belief's draws (no one asks the robot: only it knows where the object truly is)."""
     ik_grasp_error: float | None = None
     """The arm's inverse-kinematics residual at the grasp (m), when the job failed as out of reach."""
     first_check: FirstCheck | None = None
@@ -238,6 +297,9 @@ class EventView(BaseModel):
     """One entry of a job's history: the state it left the job in, and what happened (``data``: a
     :class:`LearningUpdate` for ``update``, :class:`Resumed` for ``resumed``, :class:`DeploymentFailed`
     for ``deployment_failed``, :class:`FirstCheck` for ``first_check``, the changed summary fields for
+
+
+    for ``deployment_failed``, :class:`BeliefUpdate` for ``belief_update``, the changed summary fields for
     ``state``)."""
 
     seq: int
@@ -252,6 +314,9 @@ EVENT_DATA: dict[str, type[Record]] = {
     "resumed": Resumed,
     "deployment_failed": DeploymentFailed,
     "first_check": FirstCheck,
+
+
+    "belief_update": BeliefUpdate,
 }
 """The model of each event kind's data (``state`` events carry changed summary fields)."""
 

@@ -497,9 +497,11 @@ def build_report(
         "job_id": job_id,
         "status": result.get("state", job.get("state")),
         "dmp_only_success": s.dmp_only_success,
+        "replan_mode": s.replan_mode,
         "updates": s.updates,
         "rollouts": s.rollouts,
         "attempts": len(s.attempts),
+        "attempt_log": attempt_log(s),
         "final_cost": s.final_cost,
         "fingers": s.fingers,
         "lifted": s.lifted,
@@ -520,6 +522,119 @@ def build_report(
         "relay": relay_stats,
         "exit_codes": exit_codes,
     }
+
+
+def _cm(v: float | None) -> float | None:
+    return None if v is None else round(100 * float(v), 2)
+
+
+def _belief_entry(b: Any) -> dict[str, Any] | None:
+    """A belief at a glance, in centimetres: its mean (x, y), spread and effective sample size."""
+    if b is None or not b.mean:
+        return None
+    return {
+        "mean_cm": [_cm(v) for v in b.mean[:2]],
+        "spread_cm": _cm(b.position_spread),
+        "ess": round(float(b.ess), 1),
+    }
+
+
+def attempt_log(s: JobSummary) -> list[dict[str, Any]]:
+    """One entry per attempt: how its belief came to be (``mode``), what it said before and (after a
+    failed deployment) after the update, the effective sample size after the contact evidence, the
+    evidence used (which fingers touched when, seconds from the start), the learning it took and the
+    outcome on the robot."""
+    log: list[dict[str, Any]] = []
+    for a in s.attempts:
+        u = a.belief_update
+        d = a.deployment
+        evidence = None
+        if u is not None and u.evidence is not None:
+            evidence = {
+                "touched": {f: round(t, 3) for f, t in u.evidence.onsets.items() if t is not None},
+                "lift_cm": _cm(u.evidence.lift),
+            }
+        log.append(
+            {
+                "attempt": a.attempt + 1,
+                "mode": a.mode,
+                "world": a.world,
+                "belief_before": _belief_entry(a.belief),
+                "updates": a.updates,
+                "robot_executions": a.robot_executions,
+                "succeeded_in_simulation": a.succeeded_in_simulation,
+                "outcome": None
+                if d is None
+                else {"success": d.success, "fingers": d.fingers, "lift_cm": _cm(d.lift)},
+                "update": None
+                if u is None
+                else {
+                    "mode": u.mode,
+                    "evidence": evidence,
+                    "ess_after_contacts": None if u.ess_contacts is None else round(u.ess_contacts, 1),
+                    "consistent": u.consistent,
+                    "predicted_push_cm": _cm(u.predicted_push),
+                    "resampled": u.resampled,
+                    "reset": u.reset,
+                    "belief_after": _belief_entry(u.after),
+                },
+            }
+        )
+    return log
+
+
+def story(report: dict[str, Any]) -> list[str]:
+    """The attempts told in words: what each planned from, what happened, what the avatar learned."""
+    lines = []
+    for e in report.get("attempt_log") or []:
+        b = e["belief_before"]
+        where = (
+            ""
+            if b is None
+            else f" against its belief (mean {b['mean_cm'][0]:.1f}, {b['mean_cm'][1]:.1f} cm, "
+            f"spread {b['spread_cm']:.1f} cm)"
+        )
+        learned = f"{e['updates']} update(s)" + (
+            f", {e['robot_executions']} roll-outs on the robot" if e["robot_executions"] else ""
+        )
+        out = e["outcome"]
+        result = (
+            "not deployed"
+            if out is None
+            else (
+                "GRASPED"
+                if out["success"]
+                else f"failed ({out['fingers']} fingers, lift {out['lift_cm']} cm)"
+            )
+        )
+        lines.append(
+            f"  attempt {e['attempt']} ({e['mode']}, {e['world']} world): planned{where} in {learned}; "
+            f"{result}"
+        )
+        u = e["update"]
+        if u is None:
+            continue
+        after = u["belief_after"]
+        if u["mode"] == "belief" and u["evidence"] is not None:
+            touched = ", ".join(f"{f} at {t:.2f} s" for f, t in u["evidence"]["touched"].items()) or "nothing"
+            lines.append(
+                f"    learned from it: touched {touched}; {u['consistent']} hypotheses predicted exactly "
+                f"that (ESS {u['ess_after_contacts']}), the farm predicted a push of "
+                f"{u['predicted_push_cm']} cm"
+                + (
+                    "; the new look was explained by no hypothesis: belief restarted there"
+                    if u["reset"]
+                    else ""
+                )
+            )
+        else:
+            lines.append(f"    re-planned from a new look only ({u['mode']})")
+        if after is not None:
+            lines.append(
+                f"    belief now: mean {after['mean_cm'][0]:.1f}, {after['mean_cm'][1]:.1f} cm, spread "
+                f"{after['spread_cm']:.1f} cm, ESS {after['ess']}"
+            )
+    return lines
 
 
 def outage_report(outages: Sequence[Any], relay_stats: dict[str, Any] | None) -> dict[str, Any] | None:
@@ -549,9 +664,10 @@ def summary(report: dict[str, Any]) -> str:
         f"job {report['job_id']}: {report['status'].upper()}",
         f"  object {report['object']} moved by {report['shift']} m, perceived {report['uncertainty']} m off; "
         f"{report.get('scene', 'floating')} scene, learner {report['learner']}, seed {report['seed']}",
-        f"  DMP alone would have {'grasped' if report['dmp_only_success'] else 'failed'}; "
-        f"{report['updates']} learning updates, {report['rollouts']} simulated roll-outs, "
-        f"{report['attempts']} deployment attempt(s)",
+        f"  DMP alone {'passed' if report['dmp_only_success'] else 'failed'} the check against the prior "
+        f"belief; {report['updates']} learning updates, {report['rollouts']} simulated roll-outs, "
+        f"{report['attempts']} deployment attempt(s), re-plan mode {report.get('replan_mode')}",
+        *story(report),
         f"  fingers {report['fingers']}, lifted {report['lifted']}, final cost "
         f"{report['final_cost'] if report['final_cost'] is None else round(report['final_cost'], 4)}",
         f"  one-way delay measured on the link: {'—' if delay is None else f'{delay * 1000:.1f} ms'}",

@@ -7,6 +7,9 @@
     mmt-experiment place|tower [--reduced] [--out DIR] [--seeds N] [--max-updates N] [--learners ...]
                    [--errors CM,...] [--axes x,y,yaw] [--render]
     mmt-experiment report [--reduced] [--out DIR]      # figures and report.md from results.csv only
+    mmt-experiment belief [--objects ...] [--errors CM,...] [--seeds N] [--modes ...] [--max-attempts N]
+                          [--out DIR]                 # re-plan modes against the oracle
+                                                      # (avatar_station.experiments.belief)
 
 ``place`` and ``tower`` are the task sweeps (``avatar_station.experiments.tasks``): the support (the pad,
 or the tower's base cube) moved in x, y and yaw, and perceived with error, every learner; the floating
@@ -237,6 +240,10 @@ def write_outputs(folder: Path, rows: list[dict[str, Any]], meta: dict[str, Any]
 def main(argv: Sequence[str] | None = None) -> int:
     """The command line (module docstring); returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["belief"]:  # re-planning from the belief, against the oracle: its own options
+        from avatar_station.experiments import belief
+
+        return belief.main(argv[1:])
     args = parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
