@@ -13,13 +13,16 @@ robot and its world here (DESIGN §2, §7):
   is no such setting (``WorldSettings``);
 - **perception** reports the true pose plus a fixed horizontal error of ``perception_error`` metres in a
   direction drawn once from ``perception_seed`` (the paper's uncertainty magnitude), plus optional fresh
-  noise at every look;
+  noise at every look; it states the spread ``uncertainty`` and, because most of its error persists
+  between looks, a correlation (:data:`PERSISTENT`, less when fresh noise is configured);
 - **execution** simulates the deployed trajectory in the true world, on the configured scene (the floating
-  hand, or the arm whose reach and joint limits bite), and reports the grasp outcome.
+  hand, or the arm whose reach and joint limits bite), and reports the grasp outcome with the sensor
+  record; an execution that did not grasp leaves the object where it pushed it (upright: the pose is
+  x, y and yaw) until the job ends, as a real table would.
 
-Being a simulation it can also say what would have happened (:meth:`SimulatedRobot.dry_run`) and expose the
-true pose for the ``true`` learning world (the paper's evaluation mode); a hardware driver returns
-``None`` for both.
+Being a simulation it can also say what would have happened (:meth:`SimulatedRobot.dry_run`) and what
+the true pose is (:meth:`SimulatedRobot.true_pose`); neither is part of the interface, and the avatar's
+pipeline uses neither (DESIGN §9: only the robot knows where the object truly is).
 """
 
 from __future__ import annotations
@@ -34,10 +37,15 @@ from numpy.typing import ArrayLike, NDArray
 
 from avatar_station.config import WorldSettings
 from avatar_station.evidence import SensorRecord
+from common import frames
 from common.scene import DEFAULT_HAND_POSE, OBJECTS, resolve_object
 from common.sim import GraspResult, GraspSimulator, GraspTiming
 
 Array = NDArray[np.float64]
+PERSISTENT = 0.9
+"""The correlation between looks the simulated driver states for its fixed error (below 1: a driver does
+not know its error is exactly fixed)."""
+TIPPED = 0.5  # rad: an object whose roll or pitch ends beyond this fell over; its yaw is left as it was
 
 
 @dataclass(frozen=True, eq=False)
@@ -164,17 +172,31 @@ class SimulatedRobot:
     def perceive(self, target: str) -> Perception:
         pose = self.true_pose(target)
         pose[:2] += self._error
-        if self.settings.perception_noise > 0:
+        noise = self.settings.perception_noise
+        if noise > 0:
             with self._lock:
-                pose[:2] += self._noise_rng.normal(0.0, self.settings.perception_noise, 2)
-        return Perception(pose=pose, position_std=self.settings.uncertainty)
+                pose[:2] += self._noise_rng.normal(0.0, noise, 2)
+        sigma = self.settings.uncertainty
+        rho = min(PERSISTENT, sigma**2 / (sigma**2 + noise**2))  # the fixed error's share
+        return Perception(pose=pose, position_std=sigma, correlation=rho)
 
     def world_state(self) -> dict[str, Array]:
         return {name: np.array(self.perceive(name).pose) for name in OBJECTS}
 
     # ------------------------------------------------------------------ acting
     def execute(self, reach: Array, dt: float, timing: GraspTiming, target: str) -> Deployment:
-        return self.dry_run(reach, dt, timing, target)
+        """:meth:`dry_run`, and a failed execution leaves the object where it ended (module docstring)."""
+        name = resolve_object(target)
+        sim = self._simulator(name)
+        result = sim.run(np.asarray(reach, dtype=float)[None], dt, timing, self.true_pose(name)[None])
+        if not bool(result.success[0]):
+            roll, pitch, yaw = (float(v) for v in frames.quat_to_euler(result.object_end_quat[0]))
+            with self._lock:
+                pose = self._true[name]
+                pose[:2] = result.object_end[0, :2]
+                if abs(roll) <= TIPPED and abs(pitch) <= TIPPED:
+                    pose[5] = yaw
+        return Deployment.from_result(result, SensorRecord.from_result(result))
 
     def dry_run(self, reach: Array, dt: float, timing: GraspTiming, target: str) -> Deployment:
         """What executing ``reach`` would do in the true world (the simulation can tell), with the sensor

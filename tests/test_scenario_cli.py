@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from input_station.scenario import (
@@ -212,14 +213,31 @@ def test_make_demo_runs_the_moon_job_with_a_replan(
     assert (report["scenario"], report["object"], report["shift"]) == ("moon", "box", [0.10, 0.05])
     assert (report["uncertainty"], report["seed"], report["learner"]) == (0.04, 2, "pi2")
     assert report["status"] == "succeeded", report.get("error")
-    assert report["dmp_only_success"] is False  # the DMP alone would miss on the robot
+    assert report["replan_mode"] == "belief"  # the default: no oracle anywhere in the daemons
     attempts = report["http_status"]["summary"]["attempts"]
     assert report["attempts"] == len(attempts) >= 2, "at least one re-plan"
     assert attempts[0]["deployment"]["success"] is False, "the first deployment failed on the robot"
     assert attempts[-1]["deployment"]["success"] is True and report["lifted"] is True
     assert all(a["succeeded_in_simulation"] and a["safety"]["ok"] for a in attempts)
-    assert report["updates"] >= 1 and report["rollouts"] > attempts[0]["rollouts"], "it learned"
     assert report["exit_codes"] == {"avatar": 0, "input": 0, "netem": 0}
+
+    # An honest re-plan: the failed attempt's contacts, explained on the farm, moved the belief to where
+    # the box is (the test knows the truth from the scenario's settings; the avatar never did).
+    log = report["attempt_log"]
+    assert [e["attempt"] for e in log] == list(range(1, report["attempts"] + 1))
+    assert log[0]["mode"] == "prior" and all(e["mode"] == "belief" for e in log[1:])
+    first = log[0]["update"]
+    assert first["mode"] == "belief" and first["evidence"]["touched"], "it learned from what it touched"
+    before, after = log[0]["belief_before"], first["belief_after"]
+    assert after["spread_cm"] < 0.5 * before["spread_cm"], (before, after)
+    assert log[1]["belief_before"] == after, "the re-plan planned against the updated belief"
+    summary = report["http_status"]["summary"]
+    truth = np.array(summary["object_pose_demo"][:2]) + np.array([0.10, 0.05])
+    seen = np.array(summary["perceived_pose"][:2])
+    renewed = np.array(after["mean_cm"]) / 100
+    assert np.linalg.norm(seen - truth) > 0.035  # perceived 4 cm off
+    assert np.linalg.norm(renewed - truth) < 0.6 * np.linalg.norm(seen - truth), (renewed, truth)
+    assert "learned from it: touched" in done.stdout and "belief now" in done.stdout
 
     # The Moon's delay (1.3 s ± 50 ms, so never under 1.25 s) separates each side's view of the job.
     moon = load_scenario("moon")
