@@ -52,6 +52,30 @@ from common.transport import Received
 log = logging.getLogger(__name__)
 
 
+def attempt_story(s: JobSummary) -> str | None:
+    """The last failed attempt's lesson in one line (``JobStatus.story``), ``None`` before there is one."""
+    done = [a for a in s.attempts if a.belief_update is not None]
+    if not done:
+        return None
+    a = done[-1]
+    u = a.belief_update
+    assert u is not None
+    d = a.deployment
+    head = f"attempt {a.attempt + 1} failed" + ("" if d is None else f" ({d.fingers} fingers touched)")
+    if u.evidence is not None:
+        touched = [f"{f} {t:.2f} s" for f, t in u.evidence.onsets.items() if t is not None]
+        lesson = f"contacts {', '.join(touched) or 'none'} explained on the farm, then a new look"
+    else:
+        lesson = "a new look only"
+    spread = ""
+    if u.before is not None and u.after is not None:
+        spread = (
+            f"; belief spread {100 * u.before.position_spread:.1f} -> {100 * u.after.position_spread:.1f} cm"
+            f", ESS {u.after.ess:.0f}"
+        )
+    return f"{head}; re-planned ({u.mode}) from {lesson}{spread}"
+
+
 class AvatarDaemon(Station):
     """The avatar station: construct with a config, :meth:`start`, later :meth:`close`."""
 
@@ -232,6 +256,8 @@ class AvatarDaemon(Station):
                 best_cost=s.best_cost,
                 fingers=s.fingers,
                 error=_clip(s.error),
+                attempt=len(s.attempts),
+                story=_clip(attempt_story(s)),
             ),
         )
         if rec.state.final:

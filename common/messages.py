@@ -360,8 +360,10 @@ class TaskSettings(WireModel):
     orientation and, with ``goal_learning``, metres for the goal. The defaults are the avatar's calibrated
     ones (``avatar_station.grasp_task.GraspLearning``): goal exploration 4 cm exceeds the 3–5 cm
     perception errors that break the DMP alone; 1 cm of shape exploration barely moves the end pose.
-    The first attempt learns in ``learning_world``; after a failed deployment the avatar re-plans in its
-    configured re-plan world (``true`` by default, the paper's stand-in for learning on the robot).
+    The avatar plans every attempt against its belief about the object (``avatar_station.replan``): a
+    job's ``learning_world`` stays on the wire (schema version 1) for the experiments, which read it, but
+    the avatar's pipeline does not serve it, and ``true`` never (no avatar can know the true pose); after
+    a failed deployment it re-plans as its ``pipeline.replan_mode`` says.
 
     These field names are the wire's (schema version 1) and stay; the rest of the project names the same
     settings as the learning loop does (``rollouts_per_update`` is ``n_rollouts``, ``goal_learning``
@@ -546,6 +548,11 @@ class JobStatus(WireMessage):
     """Fingers in contact in the best roll-out (or the deployment) so far."""
     error: Annotated[str, Field(max_length=MAX_TEXT)] | None = None
     """Why the job was rejected or failed (human-readable)."""
+    attempt: Seq = 0
+    """Deployments planned so far (the attempt now planning or deployed is this one, counting from 1)."""
+    story: Annotated[str, Field(max_length=MAX_TEXT)] | None = None
+    """What the last failed attempt taught the avatar, in one line (human-readable; the predictive
+    display shows it): the re-plan mode, the evidence used, the belief's spread before and after."""
 
 
 class JobResult(WireMessage):

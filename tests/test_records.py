@@ -108,7 +108,7 @@ FOREIGN = {  # a build with a field this one does not know, and an attempt with 
     "updates": 4,
     "best_cost": 0.25,
     "fingers": 3,
-    "belief": {"particles": 64},
+    "contact_map": {"cells": 64},
     "attempts": [{"attempt": 0, "world": "true", "updates": 4, "costs": [0.5, 0.25], "robot": "arm-2"}],
     "timings": {"received_at": 100.0, "finished_at": 130.0, "replanned_at": 120.0},
 }
@@ -194,7 +194,7 @@ def test_a_store_from_before_versions_is_migrated_and_its_jobs_are_served(tmp_pa
         )
         assert s["timings"]["received_at"] == 100.0 and s["timings"]["finished_at"] is None
         f = _get(f"{url}/jobs/foreign")["summary"]  # unknown fields are kept and served as stored
-        assert f["belief"] == {"particles": 64} and f["timings"]["replanned_at"] == 120.0
+        assert f["contact_map"] == {"cells": 64} and f["timings"]["replanned_at"] == 120.0
         assert f["attempts"][0]["robot"] == "arm-2" and f["attempts"][0]["costs"] == [0.5, 0.25]
         assert f["updates"] == 4 and f["best_cost"] == 0.25
         unfit = _get(f"{url}/jobs/unfit")  # fields that do not fit are left out and named
@@ -215,7 +215,7 @@ def test_a_store_from_before_versions_is_migrated_and_its_jobs_are_served(tmp_pa
         assert stored == {**UNFIT, "error": "looked at"}
         rec = store.get("foreign")
         assert rec is not None and rec.summary.attempts[0].updates == 4
-        assert rec.summary.model_extra == {"belief": {"particles": 64}}
+        assert rec.summary.model_extra == {"contact_map": {"cells": 64}}
 
 
 def test_stores_of_a_newer_version_are_refused_naming_file_and_versions(tmp_path: Path) -> None:

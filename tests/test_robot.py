@@ -112,8 +112,8 @@ def test_every_job_through_the_daemons_meets_the_same_world() -> None:
         stack.cleanup()
     expected = np.array(rest) + np.array([0.10, 0.05, 0.0, 0.0, 0.0, 0.0])
     for s in summaries:
-        np.testing.assert_allclose(s["true_pose"], expected, atol=1e-12)
-        np.testing.assert_allclose(s["perceived_pose"], expected, atol=1e-12)
+        assert "true_pose" not in s  # the avatar never learns where the object truly is
+        np.testing.assert_allclose(s["perceived_pose"], expected, atol=1e-12)  # perceived exactly
     first, last = summaries[0], summaries[2]
     assert first["dmp_only_success"] is last["dmp_only_success"] is True
     assert (first["updates"], first["success"], first["fingers"]) == (
