@@ -8,7 +8,7 @@ Each kind of name has one registry here, and only here; everything else derives 
   ``--object`` choices, the scene's objects (``common.scene.OBJECTS``);
 - :data:`SCENE_KINDS` (floating, arm): ``world.scene`` in the avatar's config, the ``--scene`` choices;
 - :data:`WORLDS` (perceived, randomized, true): where learning places the object (``TaskSettings``, the
-  avatar's ``pipeline.replan_world``, the grasp task);
+  grasp task and the experiments; the avatar's pipeline learns in the grasp task's ``belief`` world);
 - :data:`SCENE_OBJECTS` (box, cylinder, cube1 … cube3, pad): the named bodies of the task scene a step of a
   task may refer to (``common.messages.TaskStep.reference``; their geometry is ``common.scene``'s);
 - :data:`TASKS` (grasp, place, tower): what a job asks the avatar to do, and the kinds of its steps;

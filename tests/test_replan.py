@@ -321,3 +321,29 @@ def test_renew_belief_in_belief_mode_without_a_record_fuses_the_new_look_only() 
             seed=1,
             settings=settings,
         )
+
+
+# ---------------------------------------------------------------------------------------------- no oracle
+ROOT = Path(__file__).resolve().parents[1]
+TRUTH_READERS = ("true_pose", "dry_run", ".truth(", "_true[", "replan_world")
+"""What reading the truth looks like: the simulated robot's true pose and dry run, the stand-in robot's
+truth, the setting that made re-planning learn against the true pose."""
+ALLOWED = {
+    "avatar_station/robot.py",  # the simulated robot: the truth is its own
+    "avatar_station/config.py",  # names replan_world only to refuse it
+    "avatar_station/grasp_task.py",  # the learning worlds, 'true' among them for the experiments
+}
+
+
+def test_no_avatar_or_operator_code_reads_a_true_pose() -> None:
+    """Outside the robot (and the experiments, whose ``oracle`` mode is the one place that learns against
+    the truth), nothing in the avatar's or the operator's code names a reader of the true pose."""
+    found = []
+    for folder in ("avatar_station", "input_station", "common"):
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            rel = path.relative_to(ROOT).as_posix()
+            if rel in ALLOWED or rel.startswith("avatar_station/experiments/"):
+                continue
+            text = path.read_text(encoding="utf-8")
+            found += [f"{rel}: {word}" for word in TRUTH_READERS if word in text]
+    assert found == [], found
