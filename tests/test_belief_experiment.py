@@ -37,10 +37,10 @@ def test_wilson_and_mcnemar() -> None:
 
 def test_the_stand_in_robot_keeps_a_pushed_object_where_it_went() -> None:
     demo = demonstration("box")
-    robot = StandInRobot("box", demo.pose, [0.05, 0.0], 0.04)
+    robot = StandInRobot("box", demo.pose, [0.0, 0.05], 0.04)
     try:
         seen = robot.perceive("box")
-        assert seen.pose[0] == pytest.approx(demo.pose[0] + 0.05) and seen.correlation == 0.9
+        assert seen.pose[1] == pytest.approx(demo.pose[1] + 0.05) and seen.correlation == 0.9
         _, reach = demo.policy.rollout(goal=demo.policy.retarget(demo.pose, seen.pose)[1])
         out = robot.execute(reach, demo.policy.dt, demo.timing, "box")
         assert not out.success and out.record is not None and out.record.touched.any()

@@ -335,7 +335,7 @@ def test_the_avatar_daemon_learns_and_deploys_a_job_on_the_ray_farm(
         f"[http]\nport = {port}\n"
         f'[farm]\nworkers = 2\nbackend = "ray"\nray_address = "{cluster.address}"\n'
         f"start_timeout = {START_TIMEOUT}\n"
-        "[world]\nshift = [0.10, 0.05]\nuncertainty = 0.001\n"
+        "[world]\nshift = [0.10, 0.05]\nuncertainty = 1e-6\n"
     )
     config = parse_toml(AvatarConfig, text, "avatar.toml")  # what the daemon's command line does
     task = TaskSettings(exploration_goal=0.01, max_updates=40, max_attempts=1, seed=2)

@@ -30,7 +30,7 @@ from input_station.demos import encode_job
 from input_station.scenario import RunOptions, Stack, http_json, wait_until
 
 # A job that needs learning: the box moved (10, 5) cm and is perceived exactly, with a stated spread of
-# 1 mm (the avatar's belief is all but the perceived pose), but the job claims the demonstration saw it
+# a micrometre (the avatar's belief is the perceived pose), but the job claims the demonstration saw it
 # 4 cm off across the fingers, so the decoded grasp misses by 4 cm; learning against the belief with a
 # small goal exploration (1 cm) takes several updates. (Before the avatar had a belief, the same geometry
 # came from a 4 cm perception error and learning in the true world; no avatar can know that world.)
@@ -38,7 +38,7 @@ LEARNING = {
     "shift": (0.10, 0.05),
     "uncertainty": 0.0,
     "seed": 2,
-    "avatar_extra": {"world": {"uncertainty": 0.001}},
+    "avatar_extra": {"world": {"uncertainty": 1e-6}},
 }
 LEARNING_TASK = {
     "exploration_goal": 0.01,
@@ -412,7 +412,7 @@ def test_the_avatar_stores_every_change_before_it_publishes_it(tmp_path: Path) -
             "zenoh": {"listen": [endpoint]},
             "http": {"port": 0},
             "farm": {"workers": 0},
-            "world": {"shift": [0.10, 0.05], "uncertainty": 0.001},
+            "world": {"shift": [0.10, 0.05], "uncertainty": 1e-6},
         }
     )
     task = TaskSettings(exploration_goal=0.01, max_updates=6, max_attempts=1, seed=2)

@@ -597,6 +597,9 @@ def report(rows: Sequence[dict[str, Any]], meta: dict[str, Any], max_attempts: i
             f"execution on the robot, {np.mean([r['robot_executions'] for r in robot]):.0f} per run on "
             "average)."
         )
+    notes = meta.get("notes")
+    if notes:
+        lines += ["", "## What the numbers say", "", *[str(n) for n in notes]]
     lines += [
         "",
         "![success within k attempts](belief.png)",
