@@ -37,7 +37,7 @@ def test_a_scenario_on_the_arm_fails_a_grasp_that_the_floating_hand_makes() -> N
     """``mmt-scenario --scene arm`` reaches the avatar's world: the same job (the box moved 30 cm along the
     line to the arm's base, perceived exactly) succeeds with the DMP alone on the floating hand and fails
     on the arm, where the grasp is out of reach."""
-    task = {"learning_world": "true", "max_updates": 1, "max_attempts": 1}
+    task = {"max_updates": 1, "max_attempts": 1}
     summaries = {}
     for scene in ("floating", "arm"):
         stack = Stack(RunOptions("lan", scene=scene, shift=(0.3, 0.0), workers=0, quiet=True))
@@ -51,7 +51,8 @@ def test_a_scenario_on_the_arm_fails_a_grasp_that_the_floating_hand_makes() -> N
     state, summary = summaries["floating"]
     assert state == "succeeded" and summary["dmp_only_success"] is True, summary.get("error")
     state, summary = summaries["arm"]
-    assert state == "failed" and summary["dmp_only_success"] is False, summary.get("error")
+    # refused before the first check: nothing was simulated, so the farm has no verdict on the DMP alone
+    assert state == "failed" and summary.get("dmp_only_success") is None, summary.get("error")
     # out of the arm's reach: refused before any learning, with the IK residual (avatar_station.reach)
     assert summary["reason"] == "out of reach" and summary["ik_grasp_error"] > 0.05, summary.get("error")
     assert summary.get("updates", 0) == 0
