@@ -475,8 +475,8 @@ def figure(rows: Sequence[dict[str, Any]], path: Path, max_attempts: int) -> Pat
         if not runs:
             continue
         rates = [within(runs, k) / len(runs) for k in ks]
-        lo = [rates[i] - wilson(within(runs, k), len(runs))[0] for i, k in enumerate(ks)]
-        hi = [wilson(within(runs, k), len(runs))[1] - rates[i] for i, k in enumerate(ks)]
+        lo = [max(0.0, rates[i] - wilson(within(runs, k), len(runs))[0]) for i, k in enumerate(ks)]
+        hi = [max(0.0, wilson(within(runs, k), len(runs))[1] - rates[i]) for i, k in enumerate(ks)]
         ax.errorbar(ks, rates, yerr=[lo, hi], marker="o", capsize=3, label=f"{mode} (n={len(runs)})")
     ax.axhline(0.9, color="grey", linestyle=":", linewidth=1)
     ax.set_xticks(ks)
