@@ -322,10 +322,9 @@ def test_the_avatar_daemon_learns_and_deploys_a_job_on_the_ray_farm(
 ) -> None:
     """With the module's farm closed (the cluster's two CPUs are free): the real avatar daemon, its
     settings parsed from TOML with ``farm.backend = "ray"`` on the cluster's address, its Zenoh session
-    listening on loopback. A job whose box moved (10, 5) cm and whose demonstration pose is 4 cm off (the
-    decoded grasp misses) comes in over Zenoh as the input station sends it; the daemon learns on the Ray
-    actors, deploys, and the result comes back over Zenoh; its /health shows the Ray farm that did the
-    work."""
+    listening on loopback. A job whose box moved (10, 5) cm and is perceived 4 cm off (the DMP alone misses)
+    comes in over Zenoh as the input station sends it; the daemon learns on the Ray actors, deploys, and
+    the result comes back over Zenoh; its /health shows the Ray farm that did the work."""
     farm.close()
     endpoint = free_loopback_endpoint()
     port = free_port()
@@ -335,12 +334,11 @@ def test_the_avatar_daemon_learns_and_deploys_a_job_on_the_ray_farm(
         f"[http]\nport = {port}\n"
         f'[farm]\nworkers = 2\nbackend = "ray"\nray_address = "{cluster.address}"\n'
         f"start_timeout = {START_TIMEOUT}\n"
-        "[world]\nshift = [0.10, 0.05]\nuncertainty = 1e-6\n"
+        "[world]\nshift = [0.10, 0.05]\nperception_error = 0.04\nperception_seed = 2\nuncertainty = 0.04\n"
     )
     config = parse_toml(AvatarConfig, text, "avatar.toml")  # what the daemon's command line does
-    task = TaskSettings(exploration_goal=0.01, max_updates=40, max_attempts=1, seed=2)
-    # the job claims the demo saw the box 4 cm off across the fingers: the decoded grasp misses, learning
-    request = encode_job(scripted_demo("box"), "box", [0.0029, -0.0399, 0.035, 0.0, 0.0, 0.0], task=task)
+    task = TaskSettings(learning_world="true", exploration_goal=0.01, max_updates=40, max_attempts=1, seed=2)
+    request = encode_job(scripted_demo("box"), "box", [0.0, 0.0, 0.035, 0.0, 0.0, 0.0], task=task)
     with (
         AvatarDaemon(config) as daemon,
         Transport(ZenohSettings(mode="client", connect=[endpoint])) as link,

@@ -29,22 +29,15 @@ from common.zenoh_config import ZenohSettings, free_loopback_endpoint, wait_matc
 from input_station.demos import encode_job
 from input_station.scenario import RunOptions, Stack, http_json, wait_until
 
-# A job that needs learning: the box moved (10, 5) cm and is perceived exactly, with a stated spread of
-# a micrometre (the avatar's belief is the perceived pose), but the job claims the demonstration saw it
-# 4 cm off across the fingers, so the decoded grasp misses by 4 cm; learning against the belief with a
-# small goal exploration (1 cm) takes several updates. (Before the avatar had a belief, the same geometry
-# came from a 4 cm perception error and learning in the true world; no avatar can know that world.)
-LEARNING = {
-    "shift": (0.10, 0.05),
-    "uncertainty": 0.0,
-    "seed": 2,
-    "avatar_extra": {"world": {"uncertainty": 1e-6}},
-}
+# A job that needs learning: the box moved (10, 5) cm and perceived 4 cm off across the fingers; learning
+# in the true world with a small goal exploration (1 cm) takes several updates (7 with these seeds).
+LEARNING = {"shift": (0.10, 0.05), "uncertainty": 0.04, "seed": 2}
 LEARNING_TASK = {
+    "learning_world": "true",
     "exploration_goal": 0.01,
     "max_updates": 40,
     "max_attempts": 1,
-    "object_pose": [0.0029, -0.0399, 0.035, 0.0, 0.0, 0.0],  # where the job says the demo saw it
+    "object_pose": [0.0, 0.0, 0.035, 0.0, 0.0, 0.0],  # where the demo saw it, whatever the local model says
 }
 
 
@@ -412,10 +405,15 @@ def test_the_avatar_stores_every_change_before_it_publishes_it(tmp_path: Path) -
             "zenoh": {"listen": [endpoint]},
             "http": {"port": 0},
             "farm": {"workers": 0},
-            "world": {"shift": [0.10, 0.05], "uncertainty": 1e-6},
+            "world": {
+                "shift": [0.10, 0.05],
+                "perception_error": 0.04,
+                "perception_seed": 2,
+                "uncertainty": 0.04,
+            },
         }
     )
-    task = TaskSettings(exploration_goal=0.01, max_updates=6, max_attempts=1, seed=2)
+    task = TaskSettings(learning_world="true", exploration_goal=0.01, max_updates=6, max_attempts=1, seed=2)
     good = encode_job(scripted_demo("box"), "box", LEARNING_TASK["object_pose"], task=task)
     bad = JobRequest.model_construct(**{**dict(good), "schema_version": 99, "job_id": keys.new_job_id()})
     with StoreCheckingAvatar(config) as avatar:
