@@ -238,6 +238,7 @@ def test_make_demo_runs_the_moon_job_with_a_replan(
     assert np.linalg.norm(seen - truth) > 0.035  # perceived 4 cm off
     assert np.linalg.norm(renewed - truth) < 0.6 * np.linalg.norm(seen - truth), (renewed, truth)
     assert "learned from it: touched" in done.stdout and "belief now" in done.stdout
+    print("\n" + "\n".join(line for line in done.stdout.splitlines() if line.startswith("  ")))
 
     # The Moon's delay (1.3 s ± 50 ms, so never under 1.25 s) separates each side's view of the job.
     moon = load_scenario("moon")
