@@ -349,9 +349,7 @@ class Pipeline:
         if s.first_check is not None or s.perceived_pose is None or s.hand_start is None:
             return rec
         perceived = np.asarray(s.perceived_pose)
-        received = job.received
-        start, goal = received.retarget(job.request.object_pose, perceived, start=np.asarray(s.hand_start))
-        decoded = replace(received, start=start, goal=goal)
+        decoded = decode(job.received, self._grasp_setup(rec, job))
         _, reach = decoded.rollout()
         result = self._farm.evaluate(job.target, reach[None], decoded.dt, job.timing, perceived[None])
         safety = check_deployment(reach, decoded.dt, job.timing)
@@ -393,6 +391,7 @@ class Pipeline:
             if data is not None:
                 return Belief.from_plain(data)
         s = rec.summary  # a job stored before beliefs were: the prior from its perception
+        assert s.perceived_pose is not None, "a job is perceived before it plans"
         std = s.perception_std or [self.world.uncertainty, 0.0, 0.0]
         return prior_belief(
             s.perceived_pose, std[0], std[1], [job.request.task.seed, 0], self.replan.particles

@@ -138,7 +138,7 @@ def renew_belief(
     look = [float(v) for v in np.asarray(perception, dtype=float)]
     if mode in ("reperceive", "robot"):
         new = Belief.from_perception(perception, position_std, yaw_std, rng, settings.belief)
-        story = {"mode": mode, "before": before, "after": new.summary(), "perception": look}
+        story: dict[str, Any] = {"mode": mode, "before": before, "after": new.summary(), "perception": look}
         return Renewal(new, story)
     if mode != "belief":
         raise ValueError(f"re-plan mode must be one of {REPLAN_MODES}, got {mode!r}")
@@ -239,7 +239,7 @@ class RobotEvaluator:
         if traj.ndim != 3 or traj.shape[2] != 6 or poses.shape != (traj.shape[0], 6):
             raise ValueError(f"robot roll-outs must be (B, N, 6) with (B, 6) poses, got {traj.shape}")
         judged = check_deployments(traj, dt, timing, self.limits)
-        rows = []
+        rows: list[Any] = []
         for i in range(traj.shape[0]):
             if not bool(judged.ok[i]):
                 self.refused += 1

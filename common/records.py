@@ -314,8 +314,6 @@ EVENT_DATA: dict[str, type[Record]] = {
     "resumed": Resumed,
     "deployment_failed": DeploymentFailed,
     "first_check": FirstCheck,
-
-
     "belief_update": BeliefUpdate,
 }
 """The model of each event kind's data (``state`` events carry changed summary fields)."""

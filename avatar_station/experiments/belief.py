@@ -563,17 +563,17 @@ def report(rows: Sequence[dict[str, Any]], meta: dict[str, Any], max_attempts: i
             )
         )
         for other, target in (("oracle", 0.9), ("reperceive", None)):
-            runs = by_mode.get(other, {})
-            common = sorted(set(belief) & set(runs))
+            other_runs = by_mode.get(other, {})
+            common = sorted(set(belief) & set(other_runs))
             if not common:
                 lines.append(f"- `{other}`: not run.")
                 continue
             b = within([belief[c] for c in common], k)
-            o = within([runs[c] for c in common], k)
+            o = within([other_runs[c] for c in common], k)
             pairs = [
                 (
                     bool(belief[c]["success"]) and belief[c]["attempts"] <= k,
-                    bool(runs[c]["success"]) and runs[c]["attempts"] <= k,
+                    bool(other_runs[c]["success"]) and other_runs[c]["attempts"] <= k,
                 )
                 for c in common
             ]
