@@ -157,10 +157,15 @@ def test_the_farm_simulates_belief_draws_and_never_the_robots_truth(tmp_path: Pa
     assert robot.executed == 2 and len(rec.summary.attempts) == 2, rec.summary.error
     assert len(beliefs) >= 2, "the prior and the belief renewed after the failed attempt"
     hypotheses = np.concatenate([b.particle_poses() for b in beliefs])
-    poses = np.concatenate(farm.poses)
+    # The first check's one roll-out is at the pose the robot reported (the prior's centre); every other
+    # pose the farm simulates is one of the stored hypotheses.
+    first, *rest = farm.poses
+    assert np.array_equal(first, [rec.summary.perceived_pose]), "the first check runs at the perception"
+    poses = np.concatenate(rest)
     assert len(poses) > 2 * 16, "the checks, learning and the evidence batch all ran on the farm"
     nearest = np.min(np.linalg.norm(poses[:, None, :] - hypotheses[None, :, :], axis=2), axis=1)
     assert np.all(nearest < 1e-12), "every simulated pose is a stored hypothesis"
+    poses = np.concatenate([first, poses])
     robot.begin_job("box", BOX)  # where the robot puts the box for a job: the truth, for scoring only
     truth = robot.true_pose("box")
     robot.close()
