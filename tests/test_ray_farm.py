@@ -335,9 +335,10 @@ def test_the_avatar_daemon_learns_and_deploys_a_job_on_the_ray_farm(
         f'[farm]\nworkers = 2\nbackend = "ray"\nray_address = "{cluster.address}"\n'
         f"start_timeout = {START_TIMEOUT}\n"
         "[world]\nshift = [0.10, 0.05]\nperception_error = 0.04\nperception_seed = 2\nuncertainty = 0.04\n"
+        "[pipeline]\ncheck_success = 0.75\n"  # a robust plan: the DMP alone grasps in a third of the draws
     )
     config = parse_toml(AvatarConfig, text, "avatar.toml")  # what the daemon's command line does
-    task = TaskSettings(learning_world="true", exploration_goal=0.01, max_updates=40, max_attempts=1, seed=2)
+    task = TaskSettings(exploration_goal=0.01, max_updates=40, max_attempts=3, seed=2)
     request = encode_job(scripted_demo("box"), "box", [0.0, 0.0, 0.035, 0.0, 0.0, 0.0], task=task)
     with (
         AvatarDaemon(config) as daemon,

@@ -29,14 +29,16 @@ from common.zenoh_config import ZenohSettings, free_loopback_endpoint, wait_matc
 from input_station.demos import encode_job
 from input_station.scenario import RunOptions, Stack, http_json, wait_until
 
-# A job that needs learning: the box moved (10, 5) cm and perceived 4 cm off across the fingers; learning
-# in the true world with a small goal exploration (1 cm) takes several updates (7 with these seeds).
-LEARNING = {"shift": (0.10, 0.05), "uncertainty": 0.04, "seed": 2}
+# A job that needs learning: the box moved (10, 5) cm and perceived 4 cm off across the fingers, and an
+# avatar that wants a robust plan (one that grasps in 75 % of its belief's draws; the decoded DMP alone
+# grasps in about a third of them). It learns over several updates against the belief, and re-plans from
+# the evidence of a failed attempt if it needs to: no part of it knows where the box truly is.
+ROBUST = {"pipeline": {"check_success": 0.75}}
+LEARNING = {"shift": (0.10, 0.05), "uncertainty": 0.04, "seed": 2, "avatar_extra": ROBUST}
 LEARNING_TASK = {
-    "learning_world": "true",
     "exploration_goal": 0.01,
     "max_updates": 40,
-    "max_attempts": 1,
+    "max_attempts": 3,
     "object_pose": [0.0, 0.0, 0.035, 0.0, 0.0, 0.0],  # where the demo saw it, whatever the local model says
 }
 
@@ -353,7 +355,7 @@ def test_the_other_learners_run_the_mujoco_grasp_through_the_daemons(
             assert s["updates"] == budget and "no successful grasp in simulation" in s["error"], s["error"]
         else:
             assert view["result"]["state"] == "succeeded", (learner, s.get("error"), s["costs"])
-            assert s["attempts"][0]["deployment"]["success"] is True
+            assert s["attempts"][-1]["deployment"]["success"] is True
     print("\n" + "\n".join(f"{k}: {v['updates']} updates, costs {v['costs']}" for k, v in summaries.items()))
 
 
@@ -411,9 +413,10 @@ def test_the_avatar_stores_every_change_before_it_publishes_it(tmp_path: Path) -
                 "perception_seed": 2,
                 "uncertainty": 0.04,
             },
+            **ROBUST,
         }
     )
-    task = TaskSettings(learning_world="true", exploration_goal=0.01, max_updates=6, max_attempts=1, seed=2)
+    task = TaskSettings(exploration_goal=0.01, max_updates=40, max_attempts=3, seed=2)
     good = encode_job(scripted_demo("box"), "box", LEARNING_TASK["object_pose"], task=task)
     bad = JobRequest.model_construct(**{**dict(good), "schema_version": 99, "job_id": keys.new_job_id()})
     with StoreCheckingAvatar(config) as avatar:
