@@ -20,12 +20,20 @@
     # ray_address = "auto"             # backend "ray" only: "local" (the default), "auto" or "host:port"
     # chunk_timeout = 600.0            # also seed, nthread, target_only, start_timeout, max_attempts
 
-    [world]                            # the simulated remote world (stands in for the robot)
-    scene = "floating"
+    [robot]                            # the robot driver, its own process (avatar_station.robot_driver)
+    attach = false                     # false: start mmt-robot as a child (restarted if it exits);
+                                       # true: attach to a driver already running (a hardware driver)
+    # zenoh = {...}                    # the avatar's session for the robot's keys (default: child: a
+                                       # socket in the state folder; attach: listen on tcp/127.0.0.1:7472)
+    timeout = 5.0                      # seconds for a reply (execute: execute_timeout = 300.0)
+    retry = 0.5                        # seconds between looks while the robot is unreachable
+
+    [robot.world]                      # the child's simulated world (its own config; scene: also what
+    scene = "floating"                 # the farm simulates, checked against the driver's state)
     shift = [0.0, 0.0]                 # each job's object moves this far (m) from its resting pose
-    perception_error = 0.0             # the avatar perceives the object this far off (m) ...
+    perception_error = 0.0             # the robot perceives the object this far off (m) ...
     perception_seed = 0                # ... in a horizontal direction drawn from this seed
-    uncertainty = 0.03                 # perception uncertainty the avatar assumes when it learns (m)
+    uncertainty = 0.03                 # the perception uncertainty the robot states (m)
 
     [pipeline]
     max_attempts = 3                   # deployments per job (a failed one re-plans with what it taught)
@@ -41,13 +49,15 @@ never learns against the object's true pose: the paper's evaluation mode (``orac
 ``mmt-experiment belief``, and no config can select it. ``replan_world``, the setting that used to make
 re-planning learn against the true pose, is refused with a message saying what replaced it.
 
-A bad value stops start-up with a message naming the field (``common.settings``).
+A bad value stops start-up with a message naming the field (``common.settings``). The ``[world]`` table,
+the simulated world's name before the robot became its own process, is still read as ``[robot.world]``
+(giving both is refused); :attr:`AvatarConfig.world` is ``robot.world``.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Final, Literal
 
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field, model_validator
 
@@ -56,6 +66,9 @@ from common.service import HttpSettings
 from common.vocabulary import DEFAULT_SCENE, SceneName
 from common.workspace import TABLE_HALF
 from common.zenoh_config import AVATAR_ENDPOINT, ZenohSettings
+
+ROBOT_ENDPOINT: Final = "tcp/127.0.0.1:7472"
+"""Where an attached robot driver meets the avatar by default (the avatar's robot session listens here)."""
 
 
 def _default_zenoh() -> ZenohSettings:
@@ -101,6 +114,52 @@ class WorldSettings(BaseModel):
 
 ReplanMode = Literal["belief", "reperceive", "robot"]
 """How the avatar re-plans after a failed deployment (module docstring; ``avatar_station.replan``)."""
+
+
+class RobotSettings(BaseModel):
+    """The robot driver the avatar talks to (``avatar_station.robot_client``), and, for the child it starts,
+    the simulated world that child runs."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    attach: bool = False
+    """False: start ``mmt-robot`` as a child process on ``world`` (restarted when it exits). True: attach
+    to a driver already running (a hardware driver, or ``mmt-robot`` under its own service)."""
+    zenoh: ZenohSettings | None = None
+    """The avatar's session for the robot's local keys. Default: a child connects to a Unix socket in the
+    state folder; attached, the avatar listens on ``ROBOT_ENDPOINT`` (where ``mmt-robot`` connects by
+    default)."""
+    timeout: Annotated[float, Field(gt=0.0, le=600.0)] = 5.0
+    """Seconds to wait for a reply to a state query or a quick command."""
+    execute_timeout: Annotated[float, Field(gt=0.0, le=3600.0)] = 300.0
+    """Seconds to wait for an executed trajectory's reply."""
+    retry: Annotated[float, Field(gt=0.0, le=60.0)] = 0.5
+    """Seconds between looks while the robot is unreachable (a job waits for it, then resumes)."""
+    restart_delay: Annotated[float, Field(ge=0.0, le=600.0)] = 0.5
+    """Seconds before a child that exited is started again (doubling while it keeps exiting, up to 30)."""
+    pace: Annotated[float, Field(ge=0.0, le=10.0)] = 0.0
+    """The child's execution pace (``RobotDriverConfig.pace``; 1: trajectories take their real time)."""
+    world: WorldSettings = Field(default_factory=WorldSettings)
+
+
+def _robot_zenoh() -> ZenohSettings:
+    return ZenohSettings(connect=[ROBOT_ENDPOINT])
+
+
+class RobotDriverConfig(BaseModel):
+    """The robot driver's own settings (``mmt-robot --config``, :mod:`avatar_station.robot_driver`): its
+    Zenoh session (default: connect to the avatar's robot endpoint) and the simulated world it runs."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+    zenoh: ZenohSettings = Field(default_factory=_robot_zenoh)
+    world: WorldSettings = Field(default_factory=WorldSettings)
+    pace: Annotated[float, Field(ge=0.0, le=10.0)] = 0.0
+    """Executing a trajectory takes at least ``pace`` times its duration (1: real time, as a robot does;
+    0: as fast as the simulation runs)."""
+    parent_pid: Annotated[int, Field(ge=0)] = 0
+    """Exit when this process is gone (0: never; ``--parent-pid`` sets it)."""
 
 
 class PipelineSettings(BaseModel):
@@ -164,17 +223,41 @@ class AvatarConfig(BaseModel):
     zenoh: ZenohSettings = Field(default_factory=_default_zenoh)
     http: AvatarHttp = Field(default_factory=AvatarHttp)
     farm: FarmConfig = Field(default_factory=FarmConfig)
-    world: WorldSettings = Field(default_factory=WorldSettings)
+    robot: RobotSettings = Field(default_factory=RobotSettings)
     pipeline: PipelineSettings = Field(default_factory=PipelineSettings)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _old_world_table(cls, data: Any) -> Any:
+        """``[world]`` is read as ``[robot.world]`` (its name before the robot was its own process)."""
+        if not isinstance(data, dict) or "world" not in data:
+            return data
+        data = dict(data)
+        world = data.pop("world")
+        robot = data.get("robot")
+        robot = {} if robot is None else robot
+        if isinstance(robot, RobotSettings):
+            robot = robot.model_dump(exclude_unset=True)
+        if not isinstance(robot, dict):
+            return data  # the field's own validation names the problem
+        if "world" in robot:
+            raise ValueError("give robot.world only: [world] is its old name, and both are set")
+        data["robot"] = {**robot, "world": world}
+        return data
+
+    @property
+    def world(self) -> WorldSettings:
+        """The robot's world settings (``robot.world``; the scene is also what the farm simulates)."""
+        return self.robot.world
 
     @model_validator(mode="after")
     def _farm_simulates_the_world_scene(self) -> AvatarConfig:
-        """The farm simulates the world's scene: ``farm.scene`` follows ``world.scene`` (set only that)."""
+        """The farm simulates the robot's scene: ``farm.scene`` follows ``robot.world.scene`` (set that)."""
         if self.farm.scene != self.world.scene:
             if "scene" in self.farm.model_fields_set:
                 raise ValueError(
                     f"farm.scene ({self.farm.scene!r}) differs from world.scene ({self.world.scene!r}); "
-                    "the farm simulates the world's scene: set world.scene only"
+                    "the farm simulates the robot's scene: set robot.world.scene (or world.scene) only"
                 )
             self.farm = self.farm.model_copy(update={"scene": self.world.scene})
         return self

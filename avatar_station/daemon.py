@@ -14,6 +14,13 @@ opened in :meth:`AvatarDaemon.start`, closed in :meth:`AvatarDaemon.close`, supe
   station acknowledges them (custody, DESIGN §8);
 - **http** serves :mod:`avatar_station.api`.
 
+The robot is its own process (:mod:`avatar_station.robot_driver`), reached over the site's local Zenoh keys
+through :class:`~avatar_station.robot_client.RobotClient`: by default the daemon starts it as a child and
+starts it again whenever it exits (the timers look every second); with ``robot.attach`` it attaches to a
+driver already running. While the robot does not answer, ``/health`` (``robot``) and ``/metrics`` say so and
+the running job waits where it is (``robot_wait`` on the job, a ``robot_unreachable`` event, and the
+downlink status's error), then goes on when the robot is back: no job is lost.
+
 Every change to a job is written to the job store first and published on the downlink second, so what the
 operator has seen is always something the store holds.
 
@@ -32,18 +39,27 @@ from collections.abc import Callable
 from pathlib import Path
 
 from avatar_station.api import create_app
-from avatar_station.config import AvatarConfig
+from avatar_station.config import AvatarConfig, RobotDriverConfig
 from avatar_station.intake import Accepted, parse_job_request
 from avatar_station.metrics import render_metrics
 from avatar_station.pipeline import Pipeline
 from avatar_station.render import JobRenderer
-from avatar_station.robot import RobotInterface, SimulatedRobot
+from avatar_station.robot import RobotInterface
+from avatar_station.robot_client import (
+    RobotChild,
+    RobotClient,
+    RobotError,
+    RobotUnavailable,
+    driver_zenoh,
+    robot_zenoh,
+    write_driver_config,
+)
 from avatar_station.store import JobRecord, JobStore
 from common import keys
 from common.custody import Outbox
 from common.messages import JobAck, JobCancel, JobResult, JobState, JobStatus, ResultAck, WorldState
 from common.mujoco_log import LOG_NAME, reset_log, route_log
-from common.records import FarmView, Health, JobSummary, LinkView, PeerView, Timings
+from common.records import FarmView, Health, JobSummary, LinkView, PeerView, RobotView, RobotWait, Timings
 from common.service import http_token
 from common.station import Refusal, Station
 from common.store_lock import StoreLock
@@ -101,7 +117,20 @@ class AvatarDaemon(Station):
         self.store_lock = StoreLock(config.store, "avatar station").acquire()  # before the store opens
         self.store = JobStore(config.store)
         self.token_file: Path | None = None  # this run's generated HTTP token, if none is configured
-        self.robot: RobotInterface = robot or SimulatedRobot(config.world)
+        self.robot_child: RobotChild | None = None
+        self.robot_client: RobotClient | None = None
+        self.robot_mode = "local" if robot is not None else "attach" if config.robot.attach else "child"
+        if robot is None:
+            self.robot_client = robot = RobotClient(
+                config.robot,
+                robot_zenoh(config.robot, self.state_dir, config.site),
+                scene=config.world.scene,
+                interrupt=self._robot_interrupt,
+                on_wait=self._robot_wait,
+                on_back=self._robot_back,
+                clock=clock,
+            )
+        self.robot: RobotInterface = robot
         self.renderer = JobRenderer(self.store, config.world.scene)
         self.rejections_by_reason: dict[str, int] = {}
         self.results: Outbox[str] = Outbox(expected_delay=config.expected_delay)
@@ -113,6 +142,7 @@ class AvatarDaemon(Station):
         self.route(keys.Kind.RESULT_ACK, ResultAck, self._on_result_ack)
         self.every(config.pipeline.world_interval, self.publish_world)
         self.every(0.0, self._resend_results)
+        self.every(1.0, self._watch_robot)
 
     # ------------------------------------------------------------------ lifecycle
     def new_pipeline(self) -> Pipeline:
@@ -133,6 +163,7 @@ class AvatarDaemon(Station):
         route_log(self.state_dir / LOG_NAME)  # before the farm: its workers inherit where the log goes
         # Worker processes first: they are spawned, but nothing should start while sessions open.
         self.pipeline = self.new_pipeline().start()
+        self._open_robot()
         for rec in self.store.unacknowledged_results():
             self.results.add(rec.job_id, rec.job_id, self.clock())
         self.open_link(cfg.zenoh)
@@ -161,12 +192,73 @@ class AvatarDaemon(Station):
         if self.pipeline is not None:
             self.pipeline.close()
         self.robot.close()
+        if self.robot_child is not None:
+            self.robot_child.stop()
         self.store.close()
         if self.token_file is not None:
             self.token_file.unlink(missing_ok=True)
         reset_log()
         self.store_lock.release()
         log.info("avatar station stopped")
+
+    # ------------------------------------------------------------------ the robot
+    def _open_robot(self) -> None:
+        """The robot link: the client's session, and (unless attached) the driver child connected to it."""
+        client = self.robot_client
+        if client is None:
+            return
+        for endpoint in client.zenoh_settings.listen:  # a socket a crashed run left behind (the lock is ours)
+            if endpoint.startswith("unixsock-stream/"):
+                Path(endpoint.split("/", 1)[1]).unlink(missing_ok=True)
+        client.open()
+        if self.config.robot.attach:
+            return
+        cfg = self.config
+        driver = RobotDriverConfig(
+            zenoh=driver_zenoh(client.zenoh_settings),
+            world=cfg.world,
+            log_level=cfg.log_level,
+            pace=cfg.robot.pace,
+        )
+        path = write_driver_config(self.state_dir / f"{cfg.site}-robot.toml", driver)
+        self.robot_child = RobotChild(path, self.state_dir / f"{cfg.site}-robot.log", cfg.robot).start()
+
+    def _watch_robot(self) -> None:
+        """Every second: start the child again if it exited; ask the driver whether it is there."""
+        if self.robot_child is not None:
+            self.robot_child.watch()
+        if self.robot_client is not None:
+            self.robot_client.ping()
+
+    def _robot_interrupt(self) -> None:
+        """While a command waits for the robot: the running job's cancel or the shutdown ends the wait."""
+        if self.pipeline is not None:
+            self.pipeline.check_stop()
+
+    def _robot_wait(self, op: str, reason: str) -> None:
+        job_id = self.pipeline.running if self.pipeline else None
+        if job_id is not None:
+            rec = self.store.update(
+                job_id, kind="robot_unreachable", event=RobotWait(op=op, reason=reason), robot_wait=reason
+            )
+            self.publish_job(rec)
+
+    def _robot_back(self, op: str, waited: float) -> None:
+        job_id = self.pipeline.running if self.pipeline else None
+        if job_id is not None:
+            rec = self.store.update(
+                job_id, kind="robot_back", event=RobotWait(op=op, waited_s=waited), robot_wait=None
+            )
+            self.publish_job(rec)
+
+    def robot_view(self) -> RobotView:
+        """The robot for ``/health``."""
+        data: dict[str, object] = {"mode": self.robot_mode}
+        if self.robot_client is not None:
+            data.update(self.robot_client.status())
+        if self.robot_child is not None:
+            data.update(self.robot_child.status())
+        return RobotView.model_validate(data)
 
     # ------------------------------------------------------------------ intake
     def _handle(self, item: Received) -> None:
@@ -255,7 +347,7 @@ class AvatarDaemon(Station):
                 update_count=s.updates,
                 best_cost=s.best_cost,
                 fingers=s.fingers,
-                error=_clip(s.error),
+                error=_clip(s.error or (f"waiting for the robot: {s.robot_wait}" if s.robot_wait else None)),
                 attempt=len(s.attempts),
                 story=_clip(attempt_story(s)),
             ),
@@ -316,6 +408,7 @@ class AvatarDaemon(Station):
             running=running,
             peer=peer,
             farm=self.pipeline.farm_health() if self.pipeline else FarmView(),
+            robot=self.robot_view(),
             link=link,
             threads=self.threads(),
         )
@@ -326,7 +419,12 @@ class AvatarDaemon(Station):
             reasons = dict(self.rejections_by_reason)
             peer = self.peer.as_dict(self.clock())
         return render_metrics(
-            self.store, counters, reasons, peer, self.pipeline.stats() if self.pipeline else {}
+            self.store,
+            counters,
+            reasons,
+            peer,
+            self.pipeline.stats() if self.pipeline else {},
+            self.robot_view().model_dump(),
         )
 
     # ------------------------------------------------------------------ the job queue
@@ -362,6 +460,9 @@ class AvatarDaemon(Station):
         """Publish the perceived poses of every object."""
         try:
             objects = {name: pose for name, pose in self.robot.world_state().items()}
+        except (RobotUnavailable, RobotError) as exc:
+            log.debug("no world state to publish: %s", exc)
+            return
         except Exception:
             log.exception("could not read the world state")
             return

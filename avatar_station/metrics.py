@@ -1,7 +1,7 @@
 """``GET /metrics``: the avatar's counters in the Prometheus text exposition format (version 0.0.4).
 
 Written by hand (a few gauges and counters do not need a client library): jobs per state, link traffic,
-rejections by reason, the operator site's reachability, and learning totals.
+rejections by reason, the operator site's and the robot's reachability, and learning totals.
 """
 
 from __future__ import annotations
@@ -39,6 +39,7 @@ def render_metrics(
     rejections: Mapping[str, int],
     peer: Mapping[str, Any],
     pipeline: Mapping[str, float],
+    robot: Mapping[str, Any] | None = None,
 ) -> str:
     w = _Writer()
     w.metric(
@@ -73,6 +74,20 @@ def render_metrics(
         "Seconds since the last heartbeat from the input station (-1: never).",
         -1.0 if age is None else float(age),
     )
+    r = robot or {}
+    w.metric(
+        "mmt_avatar_robot_reachable",
+        "gauge",
+        "1 if the robot driver answers (0: unreachable or not heard from yet).",
+        1.0 if r.get("reachable") else 0.0,
+    )
+    for key, help_text in (
+        ("unreachable_total", "Times the robot driver stopped answering."),
+        ("driver_boots_total", "Robot driver starts the avatar has heard (a restart adds one)."),
+        ("refused_replies_total", "Robot replies refused (NaN, wrong shape, unknown object, ...)."),
+        ("restarts_total", "Times the avatar started its robot driver child again."),
+    ):
+        w.metric(f"mmt_avatar_robot_{key}", "counter", help_text, float(r.get(key) or 0))
     for key, value in sorted(pipeline.items()):
         w.metric(
             f"mmt_avatar_{key}",

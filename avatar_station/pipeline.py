@@ -67,6 +67,7 @@ from avatar_station.replan import (
     renew_belief,
 )
 from avatar_station.robot import RobotInterface
+from avatar_station.robot_client import RobotError
 from avatar_station.safety import SafetyReport, check_deployment
 from avatar_station.store import JobRecord, JobStore
 from common import codec
@@ -201,6 +202,14 @@ class Pipeline:
             if self.running is not None:
                 self._stop = _Stop(reason, requeue)
 
+    def check_stop(self) -> None:
+        """Raise the running job's pending stop (a cancel, or the daemon stopping), if there is one: for
+        waits outside the learning loop (a command waiting for an unreachable robot)."""
+        with self._lock:
+            stop = self._stop
+        if stop is not None:
+            raise stop
+
     # ------------------------------------------------------------------ one job
     def run(self, job_id: str) -> None:
         rec = self.store.get(job_id)
@@ -216,6 +225,9 @@ class Pipeline:
                 self._change(job_id, state=JobState.CANCELLED, error=stop.reason)
             else:
                 log.info("job %s interrupted (%s); it resumes at the next start", job_id, stop.reason)
+        except RobotError as exc:  # the robot refused a request, or its reply was refused: this job only
+            log.error("job %s failed: %s", job_id, exc)
+            self._change(job_id, state=JobState.FAILED, error=f"robot: {exc}", reason=exc.reason)
         except Exception as exc:
             log.error("job %s failed with an internal error:\n%s", job_id, traceback.format_exc())
             self._change(job_id, state=JobState.FAILED, error=f"internal error: {type(exc).__name__}: {exc}")

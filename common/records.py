@@ -213,6 +213,15 @@ class Resumed(Record):
     update: int | None = None
 
 
+class RobotWait(Record):
+    """The event of a job waiting for the robot (``kind = "robot_unreachable"``: ``op`` could not be
+    sent, ``reason`` says why) and of its end (``kind = "robot_back"``, after ``waited_s`` seconds)."""
+
+    op: str
+    reason: str | None = None
+    waited_s: float | None = None
+
+
 class DeploymentFailed(Record):
     """The event of a deployment that did not grasp (``kind = "deployment_failed"``): the job re-plans."""
 
@@ -255,6 +264,8 @@ class JobSummary(Record):
     dmp_only_success: bool | None = None
     """Whether the decoded DMP alone passed the first check: the farm's verdict at update 0, against the
     prior belief's draws (no one asks the robot: only it knows where the object truly is)."""
+    robot_wait: str | None = None
+    """Why the job is waiting for the robot now (it is unreachable), or None."""
     ik_grasp_error: float | None = None
     """The arm's inverse-kinematics residual at the grasp (m), when the job failed as out of reach."""
     first_check: FirstCheck | None = None
@@ -315,6 +326,8 @@ EVENT_DATA: dict[str, type[Record]] = {
     "deployment_failed": DeploymentFailed,
     "first_check": FirstCheck,
     "belief_update": BeliefUpdate,
+    "robot_unreachable": RobotWait,
+    "robot_back": RobotWait,
 }
 """The model of each event kind's data (``state`` events carry changed summary fields)."""
 
@@ -348,6 +361,20 @@ class FarmView(BaseModel):
     error: str | None = None
 
 
+class RobotView(BaseModel):
+    """The robot driver as the avatar sees it (``avatar_station.robot_client``): whether it answers, since
+    when it does not, what it last said about itself, the child process (when the avatar started it)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    mode: str | None = None
+    """``child`` (the avatar starts and restarts it), ``attach`` (a driver already running) or ``local``
+    (a robot object handed to the daemon in-process)."""
+    reachable: bool | None = None
+    unreachable_since: float | None = None
+    last_error: str | None = None
+
+
 class Health(BaseModel):
     """The avatar station's ``GET /health``."""
 
@@ -358,6 +385,7 @@ class Health(BaseModel):
     running: str | None = None
     peer: PeerView
     farm: FarmView = Field(default_factory=FarmView)
+    robot: RobotView = Field(default_factory=RobotView)
     link: LinkView
     threads: dict[str, Any] = Field(default_factory=dict)
     """The supervised threads (alive, restarts, last error) and ``failure``: why the station stopped

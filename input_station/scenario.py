@@ -110,16 +110,15 @@ def _toml(value: Any) -> str:
     raise TypeError(f"cannot write {value!r} as TOML")
 
 
-def dump_toml(data: dict[str, Any]) -> str:
-    """Enough TOML for our generated configs: scalars and arrays at the top, then one level of tables."""
+def dump_toml(data: dict[str, Any], prefix: str = "") -> str:
+    """Enough TOML for our generated configs: scalars and arrays, then tables (nested ones as dotted
+    headers, ``[robot.world]``)."""
     lines = [f"{k} = {_toml(v)}" for k, v in data.items() if not isinstance(v, dict)]
     for name, table in data.items():
         if isinstance(table, dict):
-            lines.append(f"\n[{name}]")
-            for k, v in table.items():
-                if isinstance(v, dict):
-                    raise TypeError("nested tables are not needed here")
-                lines.append(f"{k} = {_toml(v)}")
+            header = f"{prefix}{name}"
+            lines.append(f"\n[{header}]")
+            lines.append(dump_toml(table, f"{header}.").rstrip("\n"))
     return "\n".join(lines) + "\n"
 
 

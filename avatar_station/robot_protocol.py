@@ -1,0 +1,406 @@
+"""What the avatar and a robot driver say to each other over the remote site's local Zenoh keys.
+
+The robot driver (:mod:`avatar_station.robot_driver`, or a hardware driver speaking the same protocol)
+serves queryables under ``mmt/avatar/robot``; the avatar's :class:`~avatar_station.robot_client.RobotClient`
+asks them. These keys are local to the remote site: the netem relay forwards only ``mmt/up/**`` and
+``mmt/down/**``, and the site router's access control keeps ``mmt/avatar/**`` between the site's own nodes,
+so nothing here crosses the link (DESIGN §1)::
+
+    mmt/avatar/robot/state             the driver's state: boot id, scene, hand, joints, busy, job
+    mmt/avatar/robot/cmd/<op>          begin_job, end_job, hand_pose, perceive, world_state, execute
+
+Every payload is a msgpack map. A request carries ``v`` (:data:`VERSION`) and its arguments; a command
+also carries the ``job`` it belongs to (``{"target", "demo_pose"}`` or nil), so a driver restarted in the
+middle of a job re-enters it before it acts (a restart never makes a job run in a world it did not begin);
+an ``execute`` carries a ``request`` id, so a retried one is answered from the driver's memory instead of
+being run twice. A reply carries ``ok``, the driver's ``boot`` id (new at every start) and either the
+result or ``reason`` (a short code) and ``error`` (for people).
+
+Both sides validate everything they receive (:class:`ProtocolError`, with a reason code): a pose that is
+not 6 finite numbers, an array of the wrong shape, a NaN anywhere, an object the scene does not know, a
+sensor record that does not hold together (:class:`~avatar_station.evidence.SensorRecord`). The driver
+refuses a bad request with a reply saying why; the avatar refuses a bad reply, and the job that asked fails
+with that reason (the daemon keeps running). Everything here is pure: bytes in, typed values out.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Final
+
+import msgpack
+import numpy as np
+from numpy.typing import NDArray
+
+from avatar_station.evidence import SensorRecord
+from avatar_station.robot import Deployment, Perception
+from common.scene import OBJECTS, resolve_object
+from common.sim import GraspTiming
+
+Array = NDArray[np.float64]
+VERSION: Final = 1
+ROBOT_ROOT: Final = "mmt/avatar/robot"
+STATE_KEY: Final = f"{ROBOT_ROOT}/state"
+COMMANDS: Final = ("begin_job", "end_job", "hand_pose", "perceive", "world_state", "execute")
+COMMAND_KEYS: Final = f"{ROBOT_ROOT}/cmd/*"
+MAX_PAYLOAD: Final = 8 * 1024 * 1024
+MAX_STEPS: Final = 100_000
+"""The longest reach trajectory a driver accepts (steps)."""
+
+
+def command_key(op: str) -> str:
+    """The key of command ``op`` (one of :data:`COMMANDS`)."""
+    if op not in COMMANDS:
+        raise ValueError(f"unknown robot command {op!r} (known: {', '.join(COMMANDS)})")
+    return f"{ROBOT_ROOT}/cmd/{op}"
+
+
+class ProtocolError(ValueError):
+    """A request or reply that is refused: ``reason`` is a short code (``bad_payload``, ``bad_pose``,
+    ``bad_shape``, ``not_finite``, ``unknown_object``, ``bad_record``, ``unknown_command``, ``version``,
+    ``refused``), the message says what exactly."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(f"{reason}: {message}")
+        self.reason = reason
+        self.message = message
+
+
+# ---------------------------------------------------------------------------------------------- bytes
+def pack(data: Mapping[str, Any]) -> bytes:
+    """A map as msgpack bytes (floats stay floats; NaN is packed as it is, and refused on the other side)."""
+    return msgpack.packb(dict(data), use_bin_type=True)
+
+
+def unpack(payload: bytes, *, what: str) -> dict[str, Any]:
+    """The msgpack map in ``payload`` (:class:`ProtocolError` ``bad_payload`` otherwise)."""
+    if len(payload) > MAX_PAYLOAD:
+        raise ProtocolError("bad_payload", f"{what} is {len(payload)} bytes, over {MAX_PAYLOAD}")
+    try:
+        data = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as exc:
+        raise ProtocolError("bad_payload", f"{what} is not msgpack: {exc}") from None
+    if not isinstance(data, dict):
+        raise ProtocolError("bad_payload", f"{what} must be a map, got {type(data).__name__}")
+    return data
+
+
+# ---------------------------------------------------------------------------------------------- values
+def _number(value: Any, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ProtocolError("bad_payload", f"{name} must be a number, got {type(value).__name__}")
+    if not math.isfinite(value):
+        raise ProtocolError("not_finite", f"{name} is {value!r}")
+    return float(value)
+
+
+def floats(value: Any, shape: tuple[int, ...], name: str) -> Array:
+    """``value`` (nested lists of numbers) as a float array of ``shape`` (-1: any length ≥ 1), finite."""
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ProtocolError("bad_shape", f"{name} must be an array of numbers of shape {shape}") from None
+    if isinstance(value, str | bytes) or arr.ndim != len(shape):
+        raise ProtocolError("bad_shape", f"{name} must have shape {shape}, got {arr.shape}")
+    for got, want in zip(arr.shape, shape, strict=True):
+        if (want == -1 and got < 1) or (want != -1 and got != want):
+            raise ProtocolError("bad_shape", f"{name} must have shape {shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ProtocolError("not_finite", f"{name} holds NaN or infinite values")
+    return arr
+
+
+def pose(value: Any, name: str = "pose") -> Array:
+    """A 6-D pose (x, y, z, roll, pitch, yaw): 6 finite numbers."""
+    try:
+        return floats(value, (6,), name)
+    except ProtocolError as exc:
+        raise ProtocolError("bad_pose" if exc.reason == "bad_shape" else exc.reason, exc.message) from None
+
+
+def object_name(value: Any, name: str = "object") -> str:
+    """An object the scene knows (its canonical name)."""
+    if not isinstance(value, str):
+        raise ProtocolError("unknown_object", f"{name} must be an object name, got {type(value).__name__}")
+    try:
+        return resolve_object(value)
+    except (KeyError, ValueError):
+        known = ", ".join(OBJECTS)
+        message = f"{name} {value[:64]!r} is not an object of the scene ({known})"
+        raise ProtocolError("unknown_object", message) from None
+
+
+def _plain(a: Array) -> list[Any]:
+    return np.asarray(a, dtype=float).tolist()
+
+
+# ---------------------------------------------------------------------------------------------- requests
+@dataclass(frozen=True)
+class JobContext:
+    """The job a command belongs to: the object it is for and the pose its demonstration claims."""
+
+    target: str
+    demo_pose: tuple[float, ...]
+
+    def to_plain(self) -> dict[str, Any]:
+        return {"target": self.target, "demo_pose": list(self.demo_pose)}
+
+    @classmethod
+    def from_plain(cls, data: Any) -> JobContext | None:
+        if data is None:
+            return None
+        if not isinstance(data, Mapping):
+            raise ProtocolError("bad_payload", "job must be a map with target and demo_pose, or nil")
+        return cls(
+            object_name(data.get("target"), "job target"),
+            tuple(pose(data.get("demo_pose"), "job demo_pose").tolist()),
+        )
+
+
+def timing_to_plain(timing: GraspTiming) -> dict[str, float]:
+    return {k: float(v) for k, v in asdict(timing).items()}
+
+
+def timing_from_plain(data: Any) -> GraspTiming:
+    if not isinstance(data, Mapping) or set(data) != {f.name for f in fields(GraspTiming)}:
+        names = ", ".join(f.name for f in fields(GraspTiming))
+        raise ProtocolError("bad_payload", f"timing must be a map of exactly {names}")
+    values = {k: _number(v, f"timing.{k}") for k, v in data.items()}
+    try:
+        return GraspTiming(**values)
+    except ValueError as exc:
+        raise ProtocolError("bad_payload", str(exc)) from None
+
+
+def request(op: str, job: JobContext | None = None, **args: Any) -> bytes:
+    """A command (or, with ``op="state"``, a state query) as bytes."""
+    return pack({"v": VERSION, "op": op, "job": None if job is None else job.to_plain(), **args})
+
+
+@dataclass(frozen=True, eq=False)
+class Request:
+    """A decoded, validated command request (driver side)."""
+
+    op: str
+    job: JobContext | None
+    target: str | None = None
+    demo_pose: Array | None = None
+    reach: Array | None = None
+    dt: float | None = None
+    timing: GraspTiming | None = None
+    request_id: str | None = None
+
+
+def decode_request(op: str, payload: bytes) -> Request:
+    """The command ``op`` (from its key) in ``payload``, validated (:class:`ProtocolError` otherwise)."""
+    if op not in (*COMMANDS, "state"):
+        raise ProtocolError("unknown_command", f"{op[:64]!r} is not a robot command")
+    data = unpack(payload, what=f"the {op} request")
+    if data.get("v") != VERSION:
+        raise ProtocolError("version", f"request version {data.get('v')!r}, this driver speaks {VERSION}")
+    if data.get("op", op) != op:
+        raise ProtocolError("bad_payload", f"the request names op {data.get('op')!r}, its key {op!r}")
+    job = JobContext.from_plain(data.get("job"))
+    target = None
+    if op in ("begin_job", "perceive", "execute"):
+        target = object_name(data.get("target"), "target")
+    if op == "begin_job":
+        return Request(op, job, target=target, demo_pose=pose(data.get("demo_pose"), "demo_pose"))
+    if op == "execute":
+        reach = floats(data.get("reach"), (-1, 6), "reach")
+        if reach.shape[0] > MAX_STEPS:
+            raise ProtocolError("bad_shape", f"reach has {reach.shape[0]} steps, over {MAX_STEPS}")
+        dt = _number(data.get("dt"), "dt")
+        if not 0.0 < dt <= 1.0:
+            raise ProtocolError("bad_payload", f"dt must be in (0, 1] s, got {dt!r}")
+        rid = data.get("request")
+        if not (isinstance(rid, str) and 0 < len(rid) <= 64):
+            raise ProtocolError("bad_payload", "an execute request needs a request id (1..64 characters)")
+        timing = timing_from_plain(data.get("timing"))
+        return Request(op, job, target=target, reach=reach, dt=dt, timing=timing, request_id=rid)
+    return Request(op, job, target=target)
+
+
+# ---------------------------------------------------------------------------------------------- replies
+def reply_ok(boot: str, **result: Any) -> bytes:
+    return pack({"ok": True, "boot": boot, **result})
+
+
+def reply_refused(boot: str, reason: str, error: str) -> bytes:
+    return pack({"ok": False, "boot": boot, "reason": reason, "error": error[:1000]})
+
+
+@dataclass(frozen=True)
+class Reply:
+    """A decoded reply: the driver's boot id and its result map (a refusal raises instead)."""
+
+    boot: str
+    data: dict[str, Any]
+
+
+def decode_reply(payload: bytes, *, op: str) -> Reply:
+    """The reply to ``op``; :class:`ProtocolError` if it is malformed, or with the driver's own reason if
+    the driver refused the request."""
+    data = unpack(payload, what=f"the robot's {op} reply")
+    boot = data.get("boot")
+    if not (isinstance(boot, str) and 0 < len(boot) <= 64):
+        raise ProtocolError("bad_payload", f"the robot's {op} reply has no boot id")
+    ok = data.get("ok")
+    if ok is False:
+        reason, error = data.get("reason"), data.get("error")
+        reason = reason if isinstance(reason, str) and reason else "refused"
+        raise ProtocolError(reason[:64], f"the robot refused {op}: {str(error)[:1000]}")
+    if ok is not True:
+        raise ProtocolError("bad_payload", f"the robot's {op} reply has no ok flag")
+    return Reply(boot, data)
+
+
+def perception_to_plain(target: str, p: Perception) -> dict[str, Any]:
+    return {
+        "object": target,
+        "pose": _plain(p.pose),
+        "position_std": float(p.position_std),
+        "yaw_std": float(p.yaw_std),
+        "correlation": float(p.correlation),
+    }
+
+
+def perception_from_plain(data: Mapping[str, Any], target: str) -> Perception:
+    """A perception of ``target`` (the reply must name that object)."""
+    seen = object_name(data.get("object"), "perceived object")
+    if seen != resolve_object(target):
+        raise ProtocolError("unknown_object", f"asked to perceive {target!r}, the robot reported {seen!r}")
+    p = pose(data.get("pose"), "perceived pose")
+    stds = {k: _number(data.get(k, 0.0), k) for k in ("position_std", "yaw_std", "correlation")}
+    try:
+        return Perception(pose=p, **stds)
+    except ValueError as exc:
+        raise ProtocolError("bad_payload", str(exc)) from None
+
+
+def world_to_plain(objects: Mapping[str, Array]) -> dict[str, Any]:
+    return {"objects": {name: _plain(p) for name, p in objects.items()}}
+
+
+def world_from_plain(data: Mapping[str, Any]) -> dict[str, Array]:
+    objects = data.get("objects")
+    if not isinstance(objects, Mapping) or not objects:
+        raise ProtocolError("bad_payload", "world_state must map object names to poses")
+    out: dict[str, Array] = {}
+    for name, value in objects.items():
+        canonical = object_name(name, "world_state object")
+        out[canonical] = pose(value, f"world_state pose of {canonical}")
+    return out
+
+
+def _detail(value: Any) -> dict[str, object]:
+    if not isinstance(value, Mapping):
+        raise ProtocolError("bad_record", "deployment detail must be a map")
+    out: dict[str, object] = {}
+    for k, v in value.items():
+        if isinstance(v, bool | str):
+            out[k] = v
+        elif isinstance(v, int | float):
+            out[k] = _number(v, f"deployment detail {k}")
+        elif isinstance(v, Mapping) and all(isinstance(x, bool) for x in v.values()):
+            out[k] = dict(v)
+        else:
+            raise ProtocolError("bad_record", f"deployment detail {k!r} is not a plain value")
+    return out
+
+
+def deployment_to_plain(d: Deployment) -> dict[str, Any]:
+    return {
+        "success": bool(d.success),
+        "fingers": int(d.fingers),
+        "lift": float(d.lift),
+        "max_table_force": float(d.max_table_force),
+        "detail": d.detail,
+        "record": None if d.record is None else d.record.to_plain(),
+    }
+
+
+def deployment_from_plain(data: Mapping[str, Any]) -> Deployment:
+    """A deployment and its sensor record, validated (reason ``bad_record`` / ``not_finite`` /
+    ``bad_shape``)."""
+    success = data.get("success")
+    if not isinstance(success, bool):
+        raise ProtocolError("bad_record", "deployment success must be a boolean")
+    fingers = data.get("fingers")
+    if isinstance(fingers, bool) or not isinstance(fingers, int) or not 0 <= fingers <= 5:
+        raise ProtocolError("bad_record", f"deployment fingers must be an integer 0..5, got {fingers!r}")
+    lift = _number(data.get("lift"), "deployment lift")
+    force = _number(data.get("max_table_force"), "deployment max_table_force")
+    raw = data.get("record")
+    record = None
+    if raw is not None:
+        try:
+            record = SensorRecord.from_plain(raw)
+        except ValueError as exc:
+            text = str(exc)
+            reason = "not_finite" if "NaN" in text else "bad_shape" if "shape" in text else "bad_record"
+            raise ProtocolError(reason, f"sensor record: {text}") from None
+    return Deployment(
+        success=success,
+        fingers=fingers,
+        lift=lift,
+        max_table_force=force,
+        detail=_detail(data.get("detail", {})),
+        record=record,
+    )
+
+
+@dataclass(frozen=True)
+class DriverState:
+    """What ``state`` reports: the driver's boot id, process id, kind (``simulated`` or a hardware name),
+    scene, the hand's pose, joint positions (None for the floating hand), the command running now, the
+    job it is in, and how many trajectories it has executed since it started."""
+
+    boot: str
+    pid: int
+    driver: str
+    scene: str
+    hand: tuple[float, ...]
+    joints: tuple[float, ...] | None
+    busy: str | None
+    job: str | None
+    executions: int
+
+    def to_plain(self) -> dict[str, Any]:
+        return {
+            "pid": self.pid,
+            "driver": self.driver,
+            "scene": self.scene,
+            "hand": list(self.hand),
+            "joints": None if self.joints is None else list(self.joints),
+            "busy": self.busy,
+            "job": self.job,
+            "executions": self.executions,
+        }
+
+    @classmethod
+    def from_reply(cls, reply: Reply) -> DriverState:
+        d = reply.data
+        joints = d.get("joints")
+        pid, executions = d.get("pid"), d.get("executions")
+        if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in (pid, executions)):
+            raise ProtocolError("bad_payload", "state pid and executions must be non-negative integers")
+        for name in ("driver", "scene"):
+            if not isinstance(d.get(name), str):
+                raise ProtocolError("bad_payload", f"state {name} must be a string")
+        busy, job = d.get("busy"), d.get("job")
+        if not all(v is None or isinstance(v, str) for v in (busy, job)):
+            raise ProtocolError("bad_payload", "state busy and job must be strings or nil")
+        return cls(
+            boot=reply.boot,
+            pid=int(pid),  # type: ignore[arg-type]
+            driver=str(d["driver"]),
+            scene=str(d["scene"]),
+            hand=tuple(pose(d.get("hand"), "state hand").tolist()),
+            joints=None if joints is None else tuple(floats(joints, (-1,), "state joints").tolist()),
+            busy=busy,
+            job=job,
+            executions=int(executions),  # type: ignore[arg-type]
+        )
