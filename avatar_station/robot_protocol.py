@@ -311,6 +311,17 @@ def _detail(value: Any) -> dict[str, object]:
     return out
 
 
+def _non_finite(value: Any) -> bool:
+    """Whether plain data holds a float that is NaN or infinite, anywhere."""
+    if isinstance(value, float):
+        return not math.isfinite(value)
+    if isinstance(value, Mapping):
+        return any(_non_finite(v) for v in value.values())
+    if isinstance(value, list | tuple):
+        return any(_non_finite(v) for v in value)
+    return False
+
+
 def deployment_to_plain(d: Deployment) -> dict[str, Any]:
     return {
         "success": bool(d.success),
@@ -336,11 +347,13 @@ def deployment_from_plain(data: Mapping[str, Any]) -> Deployment:
     raw = data.get("record")
     record = None
     if raw is not None:
+        if _non_finite(raw):  # plain records say "never" with nil: no number in one may be NaN or infinite
+            raise ProtocolError("not_finite", "sensor record holds NaN or infinite values")
         try:
             record = SensorRecord.from_plain(raw)
         except ValueError as exc:
             text = str(exc)
-            reason = "not_finite" if "NaN" in text else "bad_shape" if "shape" in text else "bad_record"
+            reason = "bad_shape" if "shape" in text else "bad_record"
             raise ProtocolError(reason, f"sensor record: {text}") from None
     return Deployment(
         success=success,

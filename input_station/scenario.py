@@ -163,12 +163,15 @@ def write_configs(layout: Layout, opts: RunOptions) -> dict[str, Path]:
         "zenoh": {"listen": [layout.avatar_endpoint]},
         "http": {"port": layout.avatar_port, "token": layout.token},
         "farm": {"workers": opts.workers},
-        "world": {
-            "scene": opts.scene,
-            "shift": list(opts.shift),
-            "perception_error": opts.uncertainty,
-            "perception_seed": opts.seed,
-            "uncertainty": max(opts.uncertainty, 0.02),
+        # The robot driver is the avatar's child process, on its own simulated world (the truth is there).
+        "robot": {
+            "world": {
+                "scene": opts.scene,
+                "shift": list(opts.shift),
+                "perception_error": opts.uncertainty,
+                "perception_seed": opts.seed,
+                "uncertainty": max(opts.uncertainty, 0.02),
+            },
         },
     }
     for table, values in opts.avatar_extra.items():
