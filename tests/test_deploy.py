@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING
 import pytest
 import zenoh
 
-from avatar_station.config import AvatarConfig
+from avatar_station.config import ROBOT_ENDPOINT, AvatarConfig, RobotDriverConfig
 from common import keys
 from common.settings import SettingsError, load_toml
 from common.zenoh_config import (
@@ -70,6 +70,7 @@ UNITS = {
     "mmt-input-station": "input-station",
     "mmt-avatar-station": "avatar-station",
     "mmt-netem": "netem",
+    "mmt-robot": "mmt-robot",
 }
 HOSTS = {"input": "input.mmt.example", "avatar": "avatar.mmt.example"}
 OPENSSL = shutil.which("openssl")
@@ -388,6 +389,28 @@ def test_daemon_configs_validate(hosts: Hosts, tmp_path: Path, name: str) -> Non
     else:
         assert config.http.host == "127.0.0.1"
         assert config.expected_delay == d
+
+
+def test_the_robot_driver_configs_keep_its_keys_off_the_router(tmp_path: Path) -> None:
+    """The avatar starts its robot driver as a child by default (over a socket in its state folder, never
+    through the router); the driver of its own (``mmt-robot.toml``, for ``robot.attach``) connects to the
+    avatar's robot endpoint on loopback and simulates the scene the avatar's farm does."""
+    avatar = load_toml(AvatarConfig, _without_tls(CONFIGS["avatar-station"][0], tmp_path))
+    assert avatar.robot.attach is False and avatar.robot.zenoh is None
+    driver = load_toml(RobotDriverConfig, DEPLOY / "config" / "mmt-robot.toml")
+    assert driver.zenoh.connect == [ROBOT_ENDPOINT] and not driver.zenoh.listen
+    assert all(e.startswith("tcp/127.0.0.1:") for e in driver.zenoh.connect)
+    assert driver.world.scene == avatar.world.scene == avatar.farm.scene
+
+
+def _without_tls(path: Path, folder: Path) -> Path:
+    """A copy of a station config in ``folder`` without its ``[zenoh.tls]`` table and TLS endpoints (the
+    certificate files do not exist on this host)."""
+    text = re.sub(r"\[zenoh\.tls\][^\[]*", "", path.read_text())
+    text = text.replace('mode = "client"', 'mode = "peer"').replace("tls/", "tcp/")
+    out = folder / path.name
+    out.write_text(text)
+    return out
 
 
 # ---------------------------------------------------------------------------------------------- systemd units
