@@ -265,8 +265,8 @@ class RobotClient:
                 try:
                     reply = self._ask_once(op, command_key(op), request(op, job, **args), timeout)
                 except RobotUnavailable as exc:
-                    if not wait or self._closed.is_set():
-                        raise
+                    if not wait or self._closed.is_set() or self._session is None:
+                        raise  # (a link never opened has nothing to wait for)
                     if waited_since is None:
                         waited_since = self.clock()
                         log.warning("the robot is unreachable (%s); %s waits for it", exc, op)

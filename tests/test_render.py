@@ -107,8 +107,9 @@ def test_render_states_in_process_409_then_503_without_gl_then_200_then_500_when
     from avatar_station.api import create_app
 
     config = AvatarConfig.model_validate({"store": tmp_path / "avatar.sqlite", "farm": {"workers": 0}})
-    daemon = AvatarDaemon(config)  # not started: no Zenoh, no HTTP server, no threads
+    daemon = AvatarDaemon(config)  # not started: no link, no HTTP server, no threads ...
     daemon.pipeline = daemon.new_pipeline().start()
+    daemon._open_robot()  # ... but its robot driver child, which executes the job
     try:
         request = encode_job(scripted_demo("box"), "box", [0.0, 0.0, 0.035, 0.0, 0.0, 0.0])
         payload = codec.encode(request)
@@ -144,4 +145,6 @@ def test_render_states_in_process_409_then_503_without_gl_then_200_then_500_when
     finally:
         daemon.pipeline.close()
         daemon.robot.close()
+        assert daemon.robot_child is not None
+        daemon.robot_child.stop()
         daemon.store.close()
