@@ -257,13 +257,14 @@ def test_a_job_through_the_driver_is_what_the_simulated_robot_does_in_process(li
         local.begin_job("box", BOX_REST)
         seen, expected = client.perceive("box"), local.perceive("box")
         assert np.array_equal(seen.pose, expected.pose) and seen.position_std == expected.position_std == 0.02
+        assert seen.correlation == expected.correlation
         reach = _reach(client)
         got, want = client.execute(reach, 0.01, TIMING, "box"), local.execute(reach, 0.01, TIMING, "box")
         assert (got.success, got.fingers, got.lift) == (want.success, want.fingers, want.lift)
         assert got.record is not None and want.record is not None
         assert got.record.to_plain() == want.record.to_plain()
-        world = client.world_state()
-        assert set(world) == set(OBJECTS) and np.array_equal(world["box"], seen.pose)
+        world, local_world = client.world_state(), local.world_state()  # after the same execution
+        assert set(world) == set(OBJECTS) and all(np.array_equal(world[n], local_world[n]) for n in OBJECTS)
         state = client.state()
         assert state.executions == 1 and state.job == "box" and state.driver == "simulated"
         client.end_job()
@@ -466,6 +467,7 @@ def _health(stack: Stack) -> dict[str, Any]:
     return http_json("GET", f"{stack.avatar_url}/health", timeout=5)
 
 
+@pytest.mark.timeout(600)  # a fresh driver's start under a loaded machine: once seen over a minute
 def test_the_robot_driver_killed_mid_job_is_restarted_and_the_job_completes(tmp_path: Path) -> None:
     """The avatar's robot driver child SIGKILLed while it executes a job's trajectory (at real-time pace,
     so the execution lasts seconds): the avatar reports the robot unreachable, starts it again, the job's
@@ -492,7 +494,7 @@ def test_the_robot_driver_killed_mid_job_is_restarted_and_the_job_completes(tmp_
             )
             waiting = stack.avatar_job(job_id)
             assert waiting["state"] == "deploying" and waiting["summary"]["robot_wait"], waiting["summary"]
-            view = stack.follow(job_id, timeout=120)
+            view = stack.follow(job_id, timeout=400)
             job = stack.avatar_job(job_id)
             events = http_json("GET", f"{stack.avatar_url}/jobs/{job_id}/events")
             health = _health(stack)["robot"]
