@@ -1,6 +1,6 @@
 """The avatar's belief about where an object stands: weighted pose hypotheses (particles), pure math.
 
-Notation (ALGORITHMS.md, "Belief over the object pose"; DESIGN §9)::
+Notation (``docs/algorithms.md#belief-over-the-object-pose``)::
 
     x_i = (x, y, yaw)      the object's horizontal pose under hypothesis i, i = 1..M
     w_i                    its weight, Σ w_i = 1
@@ -45,7 +45,8 @@ class BeliefSettings:
     """How large the belief is and how it is kept healthy.
 
     ``particles``: M (64–256; each hypothesis costs one roll-out when an attempt is explained).
-    ``resample_below``: resample when ESS < this fraction of M (ALGORITHMS.md: ½).
+    ``resample_below``: resample when ESS < this fraction of M
+    (``docs/algorithms.md#belief-over-the-object-pose``: ½).
     ``roughening``: K in the jitter rule above (Gordon's 0.2). ``jitter_floor``: f, the least jitter as
     a fraction of the stated standard deviation, so a belief that collapsed onto one hypothesis keeps some
     spread (with 4 cm stated: 4 mm). Measured after one failed attempt (36 box attempts at 3–7 cm, the

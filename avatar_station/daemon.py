@@ -11,7 +11,7 @@ opened in :meth:`AvatarDaemon.start`, closed in :meth:`AvatarDaemon.close`, supe
 - **pipeline** runs jobs one at a time in arrival order (:class:`avatar_station.pipeline.Pipeline`),
   resuming any job a previous run left unfinished;
 - **timers** send heartbeats and the perceived world state, and re-send final results until the input
-  station acknowledges them (custody, DESIGN §8);
+  station acknowledges them (custody, docs/architecture.md#delivery-over-a-lossy-link);
 - **http** serves :mod:`avatar_station.api`.
 
 The robot is its own process (:mod:`avatar_station.robot_driver`), reached over the site's local Zenoh keys

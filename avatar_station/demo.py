@@ -15,7 +15,8 @@
 5. ``--render FILE.png`` saves an offscreen picture of the final grasp (``MUJOCO_GL=egl`` on a headless
    machine; it is the default here when unset).
 
-``--task place`` or ``--task tower`` demonstrates a task of several steps instead (DESIGN §10): the
+``--task place`` or ``--task tower`` demonstrates a task of several steps instead
+(docs/architecture.md#tasks-of-several-steps): the
 scripted operator puts cube1 on the pad, or builds the tower (cube2 on cube1, cube3 on cube2) in one
 continuous motion; the input station's cutter (``input_station.steps``) cuts it into steps where the grip
 changes and encodes each as DMPs; ``--shift`` moves the support (the pad, or the tower's base cube) after

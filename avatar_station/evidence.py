@@ -2,7 +2,8 @@
 
 A robot reports what it measured while executing a trajectory (:class:`SensorRecord`): when each finger
 first touched the object (or that it never did), where the hand was at the first touch, the object's
-measured lift, and each finger's contact over time. The avatar explains it (DESIGN §9, ALGORITHMS.md):
+measured lift, and each finger's contact over time. The avatar explains it
+(docs/algorithms.md#evidence-from-a-failed-attempt, ``docs/algorithms.md#evidence-from-a-failed-attempt``):
 the executed trajectory is simulated against every hypothesis of the :class:`~avatar_station.belief.Belief`
 in **one** farm batch (:func:`predict_attempt`), and each hypothesis is weighted by how well its predicted
 record matches the measured one (:func:`log_likelihood`)::

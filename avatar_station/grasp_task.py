@@ -13,14 +13,16 @@ roll-out whose commanded motion the envelope would refuse before a deployment (w
 clearance, speed, acceleration) is no success, and ``P_env`` (``common.cost``) says so in its cost, so
 what learning returns is deployable. The learned goal is bounded (:func:`grasp_goal_bounds`).
 
-Learning worlds (DESIGN §2 step 6), where the object stands in each roll-out (:class:`LearningWorld`):
+Learning worlds (docs/algorithms.md#learning-worlds), where the object stands in each roll-out
+(:class:`LearningWorld`):
 
 - ``perceived``: at the pose the avatar perceives now;
 - ``randomized``: drawn per roll-out from the perception uncertainty around the perceived pose,
   deterministically from the roll-out's seed (learning a grasp robust to the uncertainty);
 - ``true``: at its true pose (the paper's evaluation mode, standing in for learning on the robot);
 - ``belief``: drawn per roll-out by weight from the avatar's belief about the object
-  (:class:`~avatar_station.belief.Belief`, DESIGN §9), deterministically from the roll-out's seed; the
+  (:class:`~avatar_station.belief.Belief`, docs/architecture.md#what-knows-the-truth), deterministically from
+  the roll-out's seed; the
   noise-free policy is checked on several draws (robust success, as in ``randomized``).
 
 :func:`learn_grasp` is what the avatar pipeline and the experiments call: the received DMP decoded for the
@@ -69,7 +71,8 @@ Array = NDArray[np.float64]
 World = str
 """A learning world's name (``common.vocabulary.WORLDS``, or :data:`BELIEF_WORLD`)."""
 BELIEF_WORLD = "belief"
-"""Roll-outs drawn from the avatar's belief (DESIGN §9). Not in ``common.vocabulary.WORLDS`` yet: no job
+"""Roll-outs drawn from the avatar's belief (docs/architecture.md#what-knows-the-truth). Not in
+``common.vocabulary.WORLDS`` yet: no job
 and no config can ask for it until the pipeline holds a belief about the object; the grasp task takes it."""
 ROBUST_WORLDS: tuple[str, ...] = ("randomized", BELIEF_WORLD)  # their check runs on several draws
 TILT_BOUND = 0.15  # rad: roll and pitch of the learned goal stay this close to the decoded top grasp

@@ -1,4 +1,5 @@
-"""The pipeline of one job (DESIGN §2, steps 4–8): perceive, believe, check, learn, guard, deploy, re-plan.
+"""The pipeline of one job (docs/architecture.md#one-job-end-to-end): perceive, believe, check, learn, guard,
+deploy, re-plan.
 
 :meth:`Pipeline._run` reads as these steps, one method each:
 
@@ -6,7 +7,7 @@
    how sure it is (a :class:`~avatar_station.robot.Perception`); the avatar's knowledge of the object is
    the prior :class:`~avatar_station.belief.Belief` made from it (``belief-0``), stored (``planning``)
    before anything uses it, so a restarted avatar plans against the same belief. The avatar never asks
-   where the object truly is: only the robot knows (DESIGN §9).
+   where the object truly is: only the robot knows (docs/architecture.md#what-knows-the-truth).
 2. **Decode and check** (:meth:`~Pipeline._plan`): the DMP is rolled out from the hand's pose with its
    goal moved to the belief's mean and simulated on the farm against draws from the belief
    (``simulating``: update 0 of the learning loop; robust success: a grasp in ``check_success`` of the

@@ -4,7 +4,8 @@ What is drawn: the job's last planned trajectory, i.e. the policy of its last fi
 (the store's ``policy-<attempt>`` artifact, a DMP whose start is the hand's), executed after the job's
 grasp timing with the object where the avatar believed it to be when it planned that attempt (the mean
 of the attempt's belief; the first perception for a job stored before beliefs were). The avatar does not
-know where the object truly is (DESIGN §9), so the picture shows the grasp as planned, not as it went on
+know where the object truly is (docs/architecture.md#what-knows-the-truth), so the picture shows the grasp as
+planned, not as it went on
 the robot. The picture is a strip of five moments (:func:`common.render.grasp_strip`).
 
 Where it is drawn: in a child process (``python -m avatar_station.render``, the job's data as JSON on

@@ -1,4 +1,5 @@
-"""How the avatar plans an attempt and re-plans after a failed one, from what it can know (DESIGN §2, §9).
+"""How the avatar plans an attempt and re-plans after a failed one, from what it can know
+(docs/architecture.md#what-knows-the-truth).
 
 The avatar's knowledge of the target object is a :class:`~avatar_station.belief.Belief`, never its true
 pose (only the robot knows that, and it says only what it perceives and what it measured):

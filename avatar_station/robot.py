@@ -2,7 +2,7 @@
 
 :class:`RobotInterface` is what a hardware driver would implement: where the hand is, where the vision
 system sees the objects, and executing a checked trajectory. :class:`SimulatedRobot` stands in for the
-robot and its world here (DESIGN §2, §7):
+robot and its world here (docs/architecture.md#what-knows-the-truth):
 
 - the **true** object poses are the scene's resting poses (its defaults). When a job begins, its target
   object moves from *its resting pose* by the configured ``shift`` (and ``shift_yaw``) — the object
@@ -22,7 +22,8 @@ robot and its world here (DESIGN §2, §7):
 
 Being a simulation it can also say what would have happened (:meth:`SimulatedRobot.dry_run`) and what
 the true pose is (:meth:`SimulatedRobot.true_pose`); neither is part of the interface, and the avatar's
-pipeline uses neither (DESIGN §9: only the robot knows where the object truly is).
+pipeline uses neither (docs/architecture.md#what-knows-the-truth: only the robot knows where the object truly
+is).
 """
 
 from __future__ import annotations

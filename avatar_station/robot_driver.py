@@ -2,7 +2,8 @@
 
 The remote world (:class:`~avatar_station.robot.SimulatedRobot`: the object's true pose, how it moved
 between demonstration and perception, the perception's error and noise, the uncertainty the driver states
-with every perception) lives in this process and nowhere else (DESIGN §9): the avatar only sees what a
+with every perception) lives in this process and nowhere else (docs/architecture.md#what-knows-the-truth): the
+avatar only sees what a
 hardware driver would give it, over the site's local Zenoh keys (:mod:`avatar_station.robot_protocol`).
 ``avatar-station`` starts one as its child by default (``robot.attach = false``, restarting it when it
 exits); a driver already running (a hardware driver, or this one under its own service) is attached to

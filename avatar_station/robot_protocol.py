@@ -4,7 +4,7 @@ The robot driver (:mod:`avatar_station.robot_driver`, or a hardware driver speak
 serves queryables under ``mmt/avatar/robot``; the avatar's :class:`~avatar_station.robot_client.RobotClient`
 asks them. These keys are local to the remote site: the netem relay forwards only ``mmt/up/**`` and
 ``mmt/down/**``, and the site router's access control keeps ``mmt/avatar/**`` between the site's own nodes,
-so nothing here crosses the link (DESIGN §1)::
+so nothing here crosses the link (docs/architecture.md#the-stations-and-the-link)::
 
     mmt/avatar/robot/state             the driver's state: boot id, scene, hand, joints, busy, job
     mmt/avatar/robot/cmd/<op>          begin_job, end_job, hand_pose, perceive, world_state, execute

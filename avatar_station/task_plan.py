@@ -1,6 +1,7 @@
 """Planning a task of several steps offline: decode, check the whole sequence, learn the failing steps.
 
-What the avatar does with a task (DESIGN §10) before it deploys anything, as a library the pipeline calls:
+What the avatar does with a task (docs/architecture.md#tasks-of-several-steps) before it deploys anything, as
+a library the pipeline calls:
 
 1. **Decode** each step against its reference object's pose at the start of that step: the demonstrated
    goal expressed in the reference's frame at demonstration time (a grasp's object, a place's support) and
@@ -19,7 +20,8 @@ What the avatar does with a task (DESIGN §10) before it deploys anything, as a 
    motion the envelope refuses fails and pays ``ENVELOPE_PENALTY`` (learning looks for deployable
    plans), and the final plan of every step is judged again.
 
-A step's cost (ALGORITHMS.md, "Several steps"): a grasp's is the grasp cost (``common.cost``: the finger
+A step's cost (``docs/algorithms.md``, "Several steps"): a grasp's is the grasp cost (``common.cost``: the
+finger
 term and the table-force penalty, plus the acceleration term per step); a place's terminal cost
 (:func:`place_cost`) weighs the placement error and the tilt, each by its tolerance, a penalty for a
 dropped object, one for an object that does not rest on its support, one for a knocked support, the same

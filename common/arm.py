@@ -32,17 +32,14 @@ grasps straight ahead. The elbow lets the wrist centre be 0.42–0.815 m from th
 grasp near the table the tool can be 0.42–0.81 m from the base's axis: a window of about ±0.2 m along the
 line to the base (here ``x``), much more across it (``y``).
 
-What the DMP alone (its goal moved with the object) then does on the arm, scanned every 5 cm and 15°: the
-box succeeds for ``x`` −25…+25 cm, every ``y`` shift up to ±40 cm and every yaw up to ±90°; the cylinder
-for ``x`` −20…+15 cm, ``y`` −40…+25 cm (and +35) and every yaw. Beyond ±25–30 cm in ``x`` the grasp
-itself is out of reach (the elbow folded to its limit towards the base, the arm stretched away from it):
-no learning can fix those. The ``y`` shifts stay reachable but approach the limits (at ``y`` −40 cm the
-elbow is nearly straight at the grasp, at +40 cm it passes within 5° of its limit on the way) and the
-joint speed limits: a retargeted DMP starts fast (0.9 m/s for a 40 cm shift, against 0.43 m/s in the
-demonstration), the arm lags behind (up to 16–27 cm) and catches up; the box survives that, the cylinder
-is knocked over at ``x`` +20 cm and ``y`` +30 and +40 cm (learnable failures). Rotated objects are
-reached (joint 7 turns ±175°), but a 90° turn makes the DMP turn the hand at ~3.6 rad/s at first, over
-joint 7's 2.4 rad/s, so the hand lags up to ~20° and catches up.
+What the DMP alone (its goal moved with the object) does on the arm is measured, not written here: the
+committed experiments (``docs/results/``) and ``docs/measurements.md`` have the shifts it grasps, the
+ones out of reach (beyond about ±25 cm in ``x`` the grasp itself is: the elbow folded to its limit
+towards the base, or the arm stretched away from it; no learning can fix those) and the ones it fails.
+The ``y`` shifts stay reachable but approach the joint limits, and the joint speed limits bite: a
+retargeted DMP starts fast (about twice the demonstration's speed for a 40 cm shift), the arm lags
+behind and catches up. Rotated objects are reached (joint 7 turns ±175°), but a 90° turn makes the DMP
+turn the hand faster at first than joint 7's 2.4 rad/s allows, so the hand lags and catches up.
 
 Putting the arm on the operator's side (``−y``, where the thumb side of the hand and the demonstrations'
 start pose put the demonstrator) makes ``y`` the hard direction, as in the paper, but the box and the

@@ -1,4 +1,5 @@
-"""The cost of a grasp roll-out (``ALGORITHMS.md``), pure: arrays in, arrays out, no simulator.
+"""The cost of a grasp roll-out (``docs/algorithms.md#cost-of-a-roll-out``), pure: arrays in, arrays out, no
+simulator.
 
 ::
 
@@ -15,7 +16,8 @@
   dimensions.
 - ``P_table`` penalises pressing the hand into the table: ``F_max`` is the largest hand–table contact force
   of the roll-out. Without it, goal learning drives the goal into the table and still "succeeds"
-  (``ALGORITHMS.md``, physically valid grasps only); the simulator also refuses success above ``F_limit``.
+  (``docs/algorithms.md#cost-of-a-roll-out``, physically valid grasps only); the simulator also refuses
+  success above ``F_limit``.
 
 Choice of weights, measured on the scripted 2 s demonstrations (box, cylinder, cube; DMP roll-outs at
 10 ms): ``∫‖ẍ‖² dt`` is 1.9–3.1 (m²/s³) noise-free and 11–12 with 1 mm (and 1 mrad) RMS tremor; with

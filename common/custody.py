@@ -1,4 +1,5 @@
-"""End-to-end delivery over a lossy store-and-forward link (DESIGN §8): the pure parts.
+"""End-to-end delivery over a lossy store-and-forward link (docs/architecture.md#delivery-over-a-lossy-link):
+the pure parts.
 
 Zenoh is reliable hop by hop, not across a relay that may drop, duplicate or reorder, so the stations keep a
 small custody protocol of their own. Everything here is pure and driven by the caller's clock, so it is

@@ -1,7 +1,7 @@
 """Discrete Dynamic Movement Primitives for 6-D end-effector trajectories.
 
 One DMP per dimension ``d`` of ``(x, y, z, roll, pitch, yaw)``, after Ijspeert et al. (2013), with the
-notation of ``ALGORITHMS.md``::
+notation of ``docs/algorithms.md#dmp``::
 
     canonical       τ ṡ = −α_s s,                      s(0) = 1, s(T) = s_end (0.01)
     transformation  τ² ÿ = α (β (g − y) − τ ẏ) + f(s),  α = 25, β = α / 4
@@ -10,7 +10,8 @@ notation of ``ALGORITHMS.md``::
 ``k_d = 1`` in the default *shape-preserving* formulation. In the *scaled* formulation
 ``k_d = (g_d − y0_d) / (g_d − y0_d)_demo``: Ijspeert's ``(g − y0)`` scaling with the weights kept in the
 demonstration's units, so both formulations share one weight space; a new goal that flips the sign of
-``g − y0`` then mirrors the movement (``ALGORITHMS.md`` explains why that is not the default). Dimensions
+``g − y0`` then mirrors the movement (``docs/algorithms.md#dmp`` explains why that is not the default).
+Dimensions
 whose demonstrated amplitude is below ``1e-6`` keep ``k_d = 1``.
 
 Roll-outs need no time loop: ``s(t)`` is closed-form, so the forcing is known at every step; the

@@ -10,7 +10,8 @@ Times are seconds: ``*_at`` fields and ``sent_at`` are the sender's wall clock (
 positive seconds. Poses are 6-D ``(x, y, z, roll, pitch, yaw)`` in metres and radians, in the world frame.
 
 Schema versions (:data:`SCHEMA_VERSION`, :data:`SUPPORTED_VERSIONS`): version 2 adds tasks of several
-steps to the :class:`JobRequest` (``task_kind``, ``object_name``, ``then``: DESIGN §10); every other message
+steps to the :class:`JobRequest` (``task_kind``, ``object_name``, ``then``:
+docs/architecture.md#tasks-of-several-steps); every other message
 is field for field what it was in version 1. A decoder accepts both versions, so an older input station's
 single-grasp JobRequest (version 1) is still accepted; a version-1 message cannot carry the version-2
 fields (it is refused if it tries). :meth:`WireMessage.at_version` stamps a message with another supported
@@ -338,7 +339,8 @@ class StepTiming(WireModel):
 
 
 class TaskStep(WireModel):
-    """One step of a task after the first (DESIGN §10): its kind, its reference object (the object a grasp
+    """One step of a task after the first (docs/architecture.md#tasks-of-several-steps): its kind, its
+    reference object (the object a grasp
     closes on, or the support a place puts the carried object on: a name in
     ``common.vocabulary.SCENE_OBJECTS``) and that object's pose when the step was demonstrated, the DMP of
     its trajectory and what it does after it."""
@@ -352,7 +354,8 @@ class TaskStep(WireModel):
 
 
 class TaskSettings(WireModel):
-    """How the avatar may learn if the decoded DMP fails in simulation (ALGORITHMS.md, DESIGN §2.6).
+    """How the avatar may learn if the decoded DMP fails in simulation (``docs/algorithms.md#policy-search``,
+    docs/architecture.md#learn-on-the-farm).
 
     ``learning_world``: roll-outs against the perceived object pose, against poses sampled from the
     perception uncertainty (robust grasp), or against the true pose (the paper's evaluation mode).
@@ -396,7 +399,8 @@ def _now() -> float:
 class JobRequest(WireMessage):
     """One demonstration, encoded: the DMP, the object as the operator saw it, grasp timing, task.
 
-    A task of several steps (schema version 2, DESIGN §10) keeps its first step, always a reach and grasp,
+    A task of several steps (schema version 2, docs/architecture.md#tasks-of-several-steps) keeps its first
+    step, always a reach and grasp,
     in the fields a single grasp has (``dmp``, ``object_kind``, ``object_pose``, ``grasp``), names that
     object exactly in ``object_name`` (there are three cubes) and carries the steps after it in ``then``.
     ``task_kind`` (``common.vocabulary.TASKS``) says what the steps are for and fixes their kinds; a task

@@ -15,7 +15,8 @@ as physiological tremor) is added to the poses; the random generator is passed i
 :func:`split_demo` cuts a demonstration into what the DMP encodes (the reach, up to the moment the grip
 starts to close) and the :class:`common.sim.GraspTiming` of the rest.
 
-Tasks of several steps (DESIGN §10): :func:`scripted_task_demo` demonstrates a whole ``grasp``, ``place``
+Tasks of several steps (docs/architecture.md#tasks-of-several-steps): :func:`scripted_task_demo` demonstrates
+a whole ``grasp``, ``place``
 or ``tower`` task in one continuous motion. Each pick is the grasp above (approach, descent, close, hold,
 lift), then a **carry** (minimum jerk to ``pregrasp_height`` above the place pose), a **place descent**,
 the hand starts to **open** (``open_still``, to ``OPEN_STILL_GRIP``) and **withdraws** straight up by

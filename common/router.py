@@ -1,7 +1,8 @@
 """``python -m common.router --config FILE``: a Zenoh router from a JSON5 config file.
 
 No ``zenohd`` binary is needed: a Python process that opens a session in ``mode: "router"`` is a full
-Zenoh router (DESIGN §6). This is what each site's router runs in a deployment (``deploy/zenoh/*.json5``,
+Zenoh router (docs/architecture.md#constraints-the-code-is-built-around). This is what each site's router runs
+in a deployment (``deploy/zenoh/*.json5``,
 ``deploy/systemd/mmt-*-router.service``). It runs like the daemons do (``common.service.run_daemon``):
 SIGINT or SIGTERM closes the session (within ``--close-timeout`` seconds) and exits 0; a second signal
 exits at once. Exit codes: 2 for a config Zenoh refuses or one that is not a router, 1 if the session

@@ -43,7 +43,7 @@ object and the hand (``mjOBJ_XBODY``: the body frame, not the centre of mass).
 The model is built once; per-episode object poses go into the initial state (:meth:`Scene.initial_state`),
 so a farm worker builds its scene once and may draw a different object pose for every roll-out.
 
-How forgiving the hand is (tuned to DESIGN §7's measurements on a floating hand; the scripted 2 s
+How forgiving the hand is (tuned to docs/measurements.md's measurements on a floating hand; the scripted 2 s
 demonstration decoded for the perceived pose, the object actually off by 1–5 cm in eight directions, 0° =
 +x along the finger row, 90° = +y towards the fingers): nothing fails at 1–2 cm; at 3 cm the box fails in
 4 of 8 directions (90°, 225°, 270°, 315°: across the grasp, where a fingertip or the thumb lands on the box),

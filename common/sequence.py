@@ -1,6 +1,7 @@
 """Tasks of several steps in simulation: one step at a time, each from the state where the last one ended.
 
-A task (DESIGN §10) is a sequence of steps cut from one demonstration where the grip changes:
+A task (docs/architecture.md#tasks-of-several-steps) is a sequence of steps cut from one demonstration where
+the grip changes:
 
 - a **grasp** step reaches an object with the hand open (a 6-D tool-point trajectory, e.g. a DMP roll-out),
   closes the hand on it, holds, and lifts it straight up;
@@ -21,7 +22,8 @@ per-roll-out states); Python only builds the controls before it and reduces the 
 with array operations after it. Only the floating-hand scene runs tasks of several steps (the arm's
 inverse kinematics would have to continue from the joints where the last step left them).
 
-Success per step (ALGORITHMS.md, "Several steps"), each with its measured quantities (:class:`StepBatch`):
+Success per step (``docs/algorithms.md``, "Several steps"), each with its measured quantities
+(:class:`StepBatch`):
 
 - grasp: ``common.sim.evaluate``'s: lifted at least 3 cm, held by the thumb and a finger at the end, no
   hand–table force above the limit (``fingers``, ``lift``, ``max_table_force``, …);

@@ -1,7 +1,8 @@
 """Running a long-lived process: its command line, logging, signals, and an HTTP server beside the work.
 
 Nothing here knows what the process does; the station daemons, the relay and the site router all run
-through :func:`run_daemon`, so that they start, fail and stop the same way (DESIGN §3, STYLE "daemons"):
+through :func:`run_daemon`, so that they start, fail and stop the same way
+(docs/architecture.md#processes-and-threads, docs/architecture.md#processes-and-threads):
 SIGINT and SIGTERM set one shutdown event, a second signal forces an immediate exit with ``128 + signum``.
 The HTTP server (uvicorn) runs in a thread of its own, so the main thread keeps the signal handlers and the
 work never waits on a request. Threads, timers and closing within a time are :mod:`common.runner`.

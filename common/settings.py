@@ -1,6 +1,7 @@
 """TOML settings validated by pydantic, with errors that name the field.
 
-Every daemon reads one TOML file into a pydantic model at start-up (DESIGN §4). :func:`load_toml` and
+Every daemon reads one TOML file into a pydantic model at start-up (docs/architecture.md#configuration).
+:func:`load_toml` and
 :func:`parse_toml` do that and turn any failure (unreadable file, bad TOML, a value the model refuses)
 into :class:`SettingsError`, whose message names the file and each offending field as a dotted path::
 

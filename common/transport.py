@@ -1,6 +1,7 @@
 """A station's Zenoh session: publish wire messages, receive samples into a queue.
 
-Zenoh callbacks run on Zenoh's own threads and must never block or do real work (STYLE, DESIGN §6), so
+Zenoh callbacks run on Zenoh's own threads and must never block or do real work
+(docs/architecture.md#constraints-the-code-is-built-around), so
 every subscription here only copies the sample's key and payload into one :class:`queue.Queue` that the
 station's intake thread drains. Publishing encodes with :mod:`common.codec` and tags the sample's
 encoding with the message type.

@@ -292,7 +292,8 @@ OBJECT_KINDS: Final[Registry[ObjectKind]] = Registry(
 # ---------------------------------------------------------------------------------------------- scene objects
 @dataclass(frozen=True, kw_only=True)
 class SceneObject(Entry):
-    """A named body of the task scene that a step of a task may refer to (DESIGN §10): an object of a
+    """A named body of the task scene that a step of a task may refer to
+    (docs/architecture.md#tasks-of-several-steps): an object of a
     kind in :data:`OBJECT_KINDS`, which the hand can grasp, carry and stack, or (``kind`` ``None``) a
     support the hand cannot grasp, such as a target pad on the table. Its geometry and default place are
     ``common.scene``'s (``OBJECTS`` and ``PADS``), which checks that the two agree."""
@@ -359,7 +360,8 @@ WORLDS: Final[Registry[World]] = Registry(
 
 # ---------------------------------------------------------------------------------------------- tasks
 STEP_KINDS: Final = ("grasp", "place")
-"""The kinds of step a task is made of (DESIGN §10): ``grasp`` (reach and grasp an object; it ends when
+"""The kinds of step a task is made of (docs/architecture.md#tasks-of-several-steps): ``grasp`` (reach and
+grasp an object; it ends when
 the hand has closed on it and lifted it) and ``place`` (carry the object in the hand and put it on a
 support; it ends when the hand has opened and withdrawn)."""
 

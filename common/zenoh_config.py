@@ -1,22 +1,26 @@
 """A ``zenoh.Config`` built from our validated settings, with timeouts derived from the link delay.
 
-Each site is its own Zenoh domain (DESIGN §1): explicit listen and connect endpoints (loopback unless the
+Each site is its own Zenoh domain (docs/architecture.md#deploy-layouts): explicit listen and connect endpoints
+(loopback unless the
 deployment says otherwise), multicast scouting off, shared memory off unless asked for. :class:`ZenohSettings`
 is the TOML-facing model (a ``[zenoh]``-style table in a daemon's config); :func:`build_config` turns it
 into a ``zenoh.Config``; :func:`config_entries` is the pure part (the ``key → JSON5 value`` entries we set),
 handy for logging and tests.
 
-Timeouts (DESIGN §1, §6). With an expected one-way delay ``D`` between the two ends of a Zenoh link (a
+Timeouts (docs/architecture.md#link-timeouts). With an expected one-way delay ``D`` between the two ends of a
+Zenoh link (a
 transport-level delay, as in direct mode over a long link; the netem relay keeps its own links short):
 open and accept timeouts ``max(10 s, 7 D)`` and lease ``max(10 s, 6 D)``, i.e. comfortably above the
 4 D and 2 D that a handshake and a keep-alive need. At D = 5 s that is the 35 s / 30 s measured to hold.
 
-Authentication and access control (DESIGN §1, multi-site deployment). :class:`TlsSettings` gives a
+Authentication and access control (docs/architecture.md#deploy-layouts, multi-site deployment).
+:class:`TlsSettings` gives a
 session its root CA, its own certificate and key, mutual TLS and name verification, for ``tls/``
 endpoints; :class:`AccessControl` is a deny-by-default (or allow-by-default) list of rules by key
 expression, message kind and direction (ingress/egress), each for named subjects matched by the
 certificate common name of the far end and/or the local network interface. Both are mostly for a site's
-router; :func:`site_access_control` builds the ACL DESIGN §1 describes (a site's own stations publish
+router; :func:`site_access_control` builds the ACL docs/architecture.md#deploy-layouts describes (a site's own
+stations publish
 its link direction and hear the other; the far site the reverse; local keys never cross).
 :func:`config_entries` writes them as Zenoh 1.10's ``transport/link/tls/*`` and ``access_control``.
 
@@ -284,7 +288,7 @@ def site_access_control(
     interfaces: list[str] | None = None,
     relay_stats: str | None = None,
 ) -> AccessControl:
-    """The ACL of one site's router (DESIGN §1), deny by default.
+    """The ACL of one site's router (docs/architecture.md#deploy-layouts), deny by default.
 
     ``stations`` are the certificate common names of this site's own nodes: they may publish on
     ``sends`` (e.g. ``mmt/up/**`` at the operator site) and subscribe to ``receives``; ``far_site`` names

@@ -2,7 +2,7 @@
 
 - A demonstration (scripted, uploaded, or recorded) becomes a JobRequest (:mod:`input_station.demos`),
   is **stored before it is first sent**, and is re-sent with backoff until the avatar's JobAck arrives
-  (DESIGN §8).
+  (docs/architecture.md#delivery-over-a-lossy-link).
 - Downlink statuses are whole snapshots: the freshest per job (highest ``seq``) is kept, with the local time
   it arrived; a final JobResult is stored once and acknowledged every time it arrives (the avatar re-sends
   it until it hears the acknowledgement).

@@ -15,7 +15,8 @@ SIGTERM, prints a summary and writes a JSON report. With ``--attach`` it uses da
 What the run sets up: the operator demonstrates against the object where the local model shows it; during
 the delay the object moves by ``--shift`` (metres) and the avatar perceives it ``--uncertainty`` metres off
 in a horizontal direction drawn from ``--seed``. On the floating hand the goal transform absorbs any shift,
-so only the perception error makes learning necessary (DESIGN §7); ``--scene arm`` puts the avatar's hand
+so only the perception error makes learning necessary (docs/architecture.md#the-scenes); ``--scene arm`` puts
+the avatar's hand
 on the 7-DoF arm, whose reach and joint limits make large shifts fail too.
 
 The report's ``timeline`` is seconds from the moment the demonstration is submitted (all daemons run on

@@ -5,7 +5,8 @@ motion with a grip channel. :func:`grip_changes` finds where the hand closes and
 crossing of the grip's midpoint with hysteresis (up through ``CLOSE_LEVEL``, down through
 ``OPEN_LEVEL``), and it spans from the last sample still within ``LEVEL_TOLERANCE`` of the level before
 to the first within it of the level after (for a single grasp exactly the samples
-``common.operator.split_demo`` cuts at). :func:`cut_steps` turns the changes into steps (DESIGN §10):
+``common.operator.split_demo`` cuts at). :func:`cut_steps` turns the changes into steps
+(docs/architecture.md#tasks-of-several-steps):
 
 - a **grasp** step ends where the hand starts to close; its reference is the object the hand closes on,
   found from the demonstration's geometry: the scene body whose footprint holds the tool point

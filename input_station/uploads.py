@@ -14,7 +14,8 @@ in a process of their own.
   JobRequest, or raises :class:`Refused` with the HTTP status and the reason (413 over a limit, 422
   unusable). It is pure: the local model's poses and the defaults come in as arguments.
 - A ``task_kind`` (``grasp``, ``place``, ``tower``: JSON field, query parameter or form field) makes the
-  demonstration a task (DESIGN §10): it is cut into steps where the grip changes and each step is encoded
+  demonstration a task (docs/architecture.md#tasks-of-several-steps): it is cut into steps where the grip
+  changes and each step is encoded
   against its reference object where the local model has it (:func:`input_station.steps.encode_task`;
   the scripted operator then demonstrates the whole task). A demonstration that cannot be that task (no
   grip change, a grip that opens before it ever closed, a step over no known object, more steps than a

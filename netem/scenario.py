@@ -27,7 +27,8 @@ A scenario file (all times in seconds, sizes in bytes)::
     [rules.link]                  # a complete link (fields not given take the defaults, not [link]'s)
     delay = 1.3
 
-The named scenarios ship in ``netem/scenarios/<name>.toml`` (DESIGN §5); :func:`load_scenario` takes a
+The named scenarios ship in ``netem/scenarios/<name>.toml`` (docs/architecture.md#named-scenarios);
+:func:`load_scenario` takes a
 name or a path to a user file. ``expected_delay`` defaults to the largest ``delay + jitter`` over the
 default link and the rules. Bad values raise :class:`common.settings.SettingsError` naming the field.
 

@@ -117,7 +117,8 @@ def test_render_writes_a_png_of_the_final_grasp(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("target", ["box", "cylinder"])
 def test_floating_hand_absorbs_every_shift_with_the_goal_transform(target: str) -> None:
-    """DESIGN §7: shifts up to ±40 cm in x and y and yaws up to ±90° all succeed, with five fingers."""
+    """docs/architecture.md#the-scenes: shifts up to ±40 cm in x and y and yaws up to ±90° all succeed, with
+    five fingers."""
     demo = demonstrate(target)
     steps = np.linspace(-0.4, 0.4, 9)
     offsets = np.zeros((2 * len(steps) + 6, 6))

@@ -1,6 +1,7 @@
 """The files in deploy/: validated as they are, and run for real where that can be done on loopback.
 
-- The router configs load in Zenoh, say what DESIGN §1 asks (TLS only, mutual authentication, name
+- The router configs load in Zenoh, say what docs/architecture.md#deploy-layouts asks (TLS only, mutual
+  authentication, name
   verification, scouting off, timeouts from the stated one-way delay D) and carry exactly the ACL that
   ``site_access_control`` builds, which ``tests/test_security.py`` shows working.
 - Run as processes (``python -m common.router``) with certificates from ``deploy/make-certs.sh`` and the

@@ -39,7 +39,8 @@ def test_a_payload_cannot_redirect_itself_to_another_jobs_key(tmp_path: Path) ->
 
 
 def test_the_store_keeps_the_highest_status_sequence_number(tmp_path: Path) -> None:
-    """Statuses are whole snapshots (DESIGN §8): a reordered or duplicated older one must not replace a
+    """Statuses are whole snapshots (docs/architecture.md#delivery-over-a-lossy-link): a reordered or
+    duplicated older one must not replace a
     newer one, neither in the job's status nor in its timeline of views; a newer one always does."""
     from input_station.store import InputStore
 

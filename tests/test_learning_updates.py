@@ -1,6 +1,7 @@
 """The pure learner updates against slow, literal references of their equations, their properties, and bad
 input. The references loop over roll-outs and time steps with the full matrices (``M_t``, ``W_t``) exactly
-as written in ALGORITHMS.md and the cited code, so the vectorised updates are checked term by term."""
+as written in ``docs/algorithms.md#policy-search`` and the cited code, so the vectorised updates are checked
+term by term."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""Named scenarios load and mean what DESIGN §5 says; bad files are refused with the field named."""
+"""Named scenarios load and mean what docs/architecture.md#named-scenarios says; bad files are refused with
+the field named."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from netem.config import RelayConfig
 from netem.loss import GilbertElliott
 from netem.scenario import LinkSet, Scenario, load_scenario, scenario_names
 
-# name → (one-way delay, jitter) from DESIGN §5
+# name → (one-way delay, jitter) from docs/architecture.md#named-scenarios
 TABLE = {
     "lan": (0.001, 0.0),
     "kontur2": (0.020, None),

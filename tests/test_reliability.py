@@ -409,7 +409,8 @@ class StoreCheckingAvatar(AvatarDaemon):
 def test_the_avatar_stores_every_change_before_it_publishes_it(tmp_path: Path) -> None:
     """A learning job (several updates, then its result), a duplicate of it and a request it rejects, sent
     over a real Zenoh session to a running avatar daemon: every ack, status and result it publishes was
-    in its SQLite file first (DESIGN §2 step 8: what the operator sees is always something the store
+    in its SQLite file first (docs/architecture.md#report-back: what the operator sees is always something the
+    store
     holds)."""
     endpoint = free_loopback_endpoint()
     config = AvatarConfig.model_validate(

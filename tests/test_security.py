@@ -1,6 +1,7 @@
 """Mutual TLS and access control between two site routers, on loopback, with certificates made now.
 
-The layout of a multi-site deployment (DESIGN §1, ``deploy/README.md``): each site runs a Zenoh router
+The layout of a multi-site deployment (docs/architecture.md#deploy-layouts, ``deploy/README.md``): each site
+runs a Zenoh router
 (a Python session in router mode); the stations are clients of their own site's router; the routers are
 linked over TLS with mutual authentication, and each router's access control (built by
 ``common.zenoh_config.site_access_control``, deny by default) lets the operator site's certificates publish

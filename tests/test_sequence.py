@@ -224,7 +224,8 @@ def _stack_record(scene: Scene, n: int = 12) -> np.ndarray:
 
 
 def test_a_place_succeeds_only_when_every_criterion_holds() -> None:
-    """Each of ALGORITHMS.md's conditions for a place, broken alone on recorded sensor data, fails the
+    """Each of ``docs/algorithms.md``'s conditions for a place, broken alone on recorded sensor data, fails
+    the
     place and shows in its own measured quantity."""
     from common.sequence import _judge_place
 

@@ -75,7 +75,7 @@ def test_a_task_run_keeps_its_steps_measured_quantities(
     else:
         assert seen["status"] == "not_within_cap" and seen["updates"] is None
     assert seen["rollouts"] > 8 and seen["costs"]
-    # What each step is judged on (ALGORITHMS.md), kept: a grasp's lift and fingers, a place's rest.
+    # What each step is judged on (``docs/algorithms.md``), kept: a grasp's lift and fingers, a place's rest.
     assert moved["lift"][0] > 0.03 and moved["fingers"][0] >= 2 and math.isnan(moved["lift"][1])
     assert abs(moved["height_error"][1]) < 0.01 and moved["drift"][1] < 0.005
     assert moved["on_support"][1] == 1.0 and moved["knocked"][1] == 0.0 and math.isnan(moved["drift"][0])

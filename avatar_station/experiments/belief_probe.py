@@ -22,7 +22,8 @@ The same is done for ``reperceive`` (the belief from ``y₂`` alone, no contact 
 The re-perception's error is either the same fixed error again (``bias``: a calibration error, what the
 simulated robot does today) or a fresh draw with the stated standard deviation (``fresh``).
 
-:class:`StandInRobot` stands in for the robot process (DESIGN §9): it alone holds the true pose and has
+:class:`StandInRobot` stands in for the robot process (docs/architecture.md#what-knows-the-truth): it alone
+holds the true pose and has
 its own simulator. The truth is read here only to score the belief (the distance of its mean to the
 truth), as the experiments' oracle mode does; nothing on the avatar side of a case sees it.
 """

@@ -2,7 +2,8 @@
 
 Every number in the report comes from the result rows (and the run's ``meta.json``: the command, the
 sweep size, the wall time); the only hand-written text is the framing and the paper's statements, quoted
-from ``ALGORITHMS.md`` ("What the paper reports"). Each section answers one question of the experiments
+from ``docs/algorithms.md#what-the-paper-reports`` ("What the paper reports"). Each section answers one
+question of the experiments
 issue and ends with a verdict (agrees / disagrees / partly) that is itself computed from the data.
 
 Conventions: "updates" are learner updates to the first success (0: the DMP alone grasped); a run with no
@@ -600,7 +601,8 @@ def build_report(
             "# Tasks of several steps on our scene",
             "",
             "Every number below is computed from `results.csv` in this folder (one row per run) by "
-            '`avatar_station/experiments/tasks.py`; success per step is ALGORITHMS.md\'s ("Several steps").',
+            "`avatar_station/experiments/tasks.py`; success per step is judged as "
+            "`docs/architecture.md#tasks-of-several-steps` says.",
             "",
             *sections,
         ]
@@ -637,7 +639,7 @@ def _header(rows: Sequence[Row], meta: Mapping[str, Any]) -> list[str]:
     return [
         f"Made by `{meta.get('command', 'mmt-experiment')}`{make}. Every number below is computed from "
         "`results.csv` in this folder (one row per run) by `avatar_station/experiments/report.py`; the "
-        "paper's statements are quoted from `ALGORITHMS.md`.",
+        "paper's statements are quoted from ``docs/algorithms.md#what-the-paper-reports``.",
         "",
         f"- Runs: {len(rows)} ({runs}). Sweep size **{size.get('name', '?')}**: seeds per condition: "
         f"{size.get('seeds', '?')}, at most {size.get('cap', '?')} updates per run (with the exploration "

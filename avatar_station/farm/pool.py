@@ -1,7 +1,8 @@
 """The process farm: spawned simulation workers on this host behind the :class:`Evaluator` contract.
 
 Workers are started with the ``spawn`` context, never ``fork``: the avatar daemon that owns the farm has
-Zenoh sessions open, and a forked child of such a process hangs or loses messages (DESIGN §6). Each worker
+Zenoh sessions open, and a forked child of such a process hangs or loses messages
+(docs/architecture.md#constraints-the-code-is-built-around). Each worker
 gets ``seed + index`` and keeps one simulator per target (built on first use, with only the target in the
 scene by default); :mod:`.worker` is its side of the pipe.
 

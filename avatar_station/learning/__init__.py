@@ -1,6 +1,6 @@
 """Policy-search learning of DMP grasps: PI², PI^BB, PoWER and eNAC, and the loop that drives them.
 
-Notation (fixed for the whole package; ``ALGORITHMS.md`` has the equations and references):
+Notation (fixed for the whole package; ``docs/algorithms.md#policy-search`` has the equations and references):
 
 - ``D = 6`` dimensions ``d`` (x, y, z, roll, pitch, yaw), ``K`` basis functions per dimension, ``N`` time
   steps ``t_0 … t_{N−1}`` of the DMP's roll-out grid (``Dmp.times()``), step ``dt``.

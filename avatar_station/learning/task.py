@@ -24,7 +24,7 @@ Array = NDArray[np.float64]
 @dataclass(frozen=True, eq=False)
 class GoalBounds:
     """Lower and upper limits ``(6,)`` for the goal (``±inf`` where unbounded): physically valid grasps
-    only (``ALGORITHMS.md``). Sampled and learned goals are clipped to them."""
+    only (``docs/algorithms.md#policy-search``). Sampled and learned goals are clipped to them."""
 
     lower: Array
     upper: Array
