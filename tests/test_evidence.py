@@ -148,11 +148,16 @@ def test_the_farm_predicts_every_hypothesis_in_one_batch_and_the_truth_explains_
     with GraspSimulator.build("box", objects=["box"]) as robot:  # stands in for the robot: the true world
         executed = robot.run(reach[None], dt, timing, BOX[None])
     assert not executed.success[0]  # the DMP alone fails at the truth: an attempt to learn from
-    for name in ("contact_onset", "contact_hand", "lift", "object_end"):
+    for name in ("contact_onset", "contact_hand"):
         assert np.array_equal(getattr(predicted, name)[truth_index], getattr(executed, name)[0]), name
+    # The farm stops a roll-out once its outcome is decided (early stop): the lift and the object's end
+    # position it reports are the ones at the stop, within a tenth of a millimetre of the full roll-out's.
+    for name in ("lift", "object_end"):
+        gap = np.abs(getattr(predicted, name)[truth_index] - getattr(executed, name)[0])
+        assert np.all(gap < 1e-4), (name, gap)
     record = SensorRecord.from_result(executed, 0)
     ll = log_likelihood(record, predicted, EvidenceModel(hand_std=0.01))
-    assert ll[truth_index] == 0.0 and np.all(np.delete(ll, truth_index) < 0.0)
+    assert ll[truth_index] > -1e-3 and np.all(np.delete(ll, truth_index) < ll[truth_index])
     with ProcessFarm(FarmConfig(workers=2)) as farm:  # the new fields travel back from the workers
         remote = predict_attempt(farm, "box", reach, dt, timing, belief)
     for name in ("contact_onset", "contact_hand", "object_end_quat"):
