@@ -258,7 +258,12 @@ class RobotClient:
         :class:`RobotUnavailable`."""
         timeout = self.settings.timeout if timeout is None else timeout
         waited_since: float | None = None
-        with self._commands:
+        # One command at a time. A command that may not wait must not queue behind one that waits for an
+        # unreachable robot either: the timer thread asks for the world state without waiting, and the same
+        # thread is the one that restarts the driver the waiting command needs.
+        if not self._commands.acquire(timeout=-1 if wait else timeout):
+            raise self._lost(op, "another command is waiting for the robot")
+        try:
             while True:
                 with self._lock:
                     job = self._job
@@ -282,6 +287,8 @@ class RobotClient:
                     if self.on_back is not None:
                         self.on_back(op, waited)
                 return reply
+        finally:
+            self._commands.release()
 
     def _ask_once(self, op: str, key: str, payload: bytes, timeout: float) -> Reply:
         """One query; the decoded reply, or :class:`RobotUnavailable` (no answer) / :class:`RobotError`
