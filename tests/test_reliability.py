@@ -157,6 +157,9 @@ def _same_learning(summary: dict[str, Any], reference: dict[str, Any]) -> None:
     assert summary["fingers"] == reference["fingers"]
 
 
+# The module's learning stack boots here and its reference job runs first (180 s alone on an idle machine,
+# with the robot child restarted after the avatar's kill): more than the suite's 300 s under two workers.
+@pytest.mark.timeout(900)
 def test_avatar_killed_mid_learning_resumes_from_its_checkpoint(
     learning_stack: Stack, reference: dict[str, Any]
 ) -> None:
