@@ -745,7 +745,8 @@ def downlink_samples(draw: st.DrawFn) -> tuple[str, bytes]:
     """A downlink key and a payload: the message for the key (its numbers sometimes extreme), one for
     another job, or anything."""
     kind = draw(st.sampled_from(["acks", "status", "status", "result", "result", "world", "heartbeat", "x"]))
-    jid = draw(st.sampled_from(SEED_IDS) | st.uuids().map(str) | BAD_IDS)
+    # Half the ids name a known job, so the accepting paths (fresh, stale) see enough traffic to count.
+    jid = draw(st.sampled_from(SEED_IDS) | st.sampled_from(SEED_IDS) | st.uuids().map(str) | BAD_IDS)
     key = {
         "acks": f"mmt/down/acks/{jid}",
         "status": f"mmt/down/jobs/{jid}/status",
