@@ -54,9 +54,9 @@ from numpy.typing import ArrayLike, NDArray
 
 from common import dmp
 from common.cost import CostTerms, rollout_cost
-from common.operator import scripted_demo, split_demo
 from common.render import Camera, RenderError, render_frames, save_png
 from common.scene import FINGERS, Scene, build_scene, resolve_object
+from common.scripted_operator import scripted_demo, split_demo
 from common.sim import Episode, GraspResult, GraspSimulator, GraspTiming, build_episode, evaluate
 from common.vocabulary import OBJECT_KINDS, SCENE_KINDS, TASKS
 
@@ -223,7 +223,7 @@ def run_task_demo(
     (x, y metres) and plan it (module docstring); the support is seen where it truly is."""
     from avatar_station.grasp_task import GraspLearning
     from avatar_station.task_plan import TaskLearning, perceived_poses, plan_task, task_steps, task_world
-    from common.operator import scripted_task_demo
+    from common.scripted_operator import scripted_task_demo
     from input_station.steps import encode_task
 
     if task not in TASKS or task == "grasp":

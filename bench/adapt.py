@@ -56,9 +56,9 @@ from avatar_station.robot import SimulatedRobot  # noqa: E402
 from avatar_station.store import JobStore  # noqa: E402
 from common import codec  # noqa: E402
 from common.messages import TaskSettings  # noqa: E402
-from common.operator import scripted_demo  # noqa: E402
 from common.scene import OBJECTS  # noqa: E402
-from input_station.demos import encode_job  # noqa: E402
+from common.scripted_operator import scripted_demo  # noqa: E402
+from input_station.demo_files import encode_job  # noqa: E402
 from netem.scenario import load_scenario  # noqa: E402
 
 SCENE = "arm"

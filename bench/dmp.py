@@ -24,7 +24,7 @@ except ImportError as exc:  # pragma: no cover - bench only
 
 def demo() -> tuple[np.ndarray, np.ndarray]:
     """The scripted operator's box demonstration (its reach part), as the stations would encode it."""
-    from common.operator import scripted_demo, split_demo
+    from common.scripted_operator import scripted_demo, split_demo
 
     reach, _timing = split_demo(scripted_demo("box"))
     return reach.times, reach.poses

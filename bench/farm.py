@@ -36,8 +36,8 @@ from avatar_station.grasp_task import (
 )
 from avatar_station.learning import GoalBounds, LearningLoop, TaskResult
 from common import dmp
-from common.operator import scripted_demo, split_demo
 from common.scene import DEFAULT_HAND_POSE, OBJECTS
+from common.scripted_operator import scripted_demo, split_demo
 from common.sim import GraspTiming
 
 BOX = OBJECTS["box"].default_pose

@@ -48,7 +48,7 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from common.operator import Demonstration  # noqa: E402
+from common.scripted_operator import Demonstration  # noqa: E402
 from input_station.device import DeviceClient, replay  # noqa: E402
 from input_station.scenario import RunOptions, Stack, http_json  # noqa: E402
 from netem.scenario import load_scenario  # noqa: E402

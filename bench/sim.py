@@ -59,8 +59,8 @@ import numpy as np
 from avatar_station.farm import FarmConfig, ProcessFarm
 from avatar_station.farm.base import EARLY_STOP_ENV
 from common import dmp
-from common.operator import scripted_demo, split_demo
 from common.scene import OBJECTS, Scene, build_scene
+from common.scripted_operator import scripted_demo, split_demo
 from common.sim import (
     IK_STRIDE,
     Episode,

@@ -32,8 +32,8 @@ from typing import Any
 import numpy as np
 
 from common import dmp
-from common.operator import scripted_demo, split_demo
 from common.scene import OBJECTS, TIMESTEP, build_scene
+from common.scripted_operator import scripted_demo, split_demo
 from common.sim import GraspResult, GraspSimulator, build_episode, evaluate
 
 Case = tuple[str, str, np.ndarray, np.ndarray, int, int]

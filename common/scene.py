@@ -43,14 +43,11 @@ object and the hand (``mjOBJ_XBODY``: the body frame, not the centre of mass).
 The model is built once; per-episode object poses go into the initial state (:meth:`Scene.initial_state`),
 so a farm worker builds its scene once and may draw a different object pose for every roll-out.
 
-How forgiving the hand is (tuned to docs/measurements.md's measurements on a floating hand; the scripted 2 s
-demonstration decoded for the perceived pose, the object actually off by 1–5 cm in eight directions, 0° =
-+x along the finger row, 90° = +y towards the fingers): nothing fails at 1–2 cm; at 3 cm the box fails in
-4 of 8 directions (90°, 225°, 270°, 315°: across the grasp, where a fingertip or the thumb lands on the box),
-the cylinder in 3 (0°, 90°, 180°: along the row the thumb slides off its round side), the cube in none; at
-4 cm the box fails in 4, the cylinder in 8, the cube in 3; at 5 cm the box and the cube in 6. Errors along
-the finger row cost fingers before they cost the grasp. Moving the object (with the goal moved with it)
-costs nothing: every shift up to ±40 cm in x or y and every yaw up to ±90° grasps with five fingers.
+How forgiving the hand is, against a perception error (the DMP alone decoded for the perceived pose,
+the object truly 1-5 cm off in eight directions), is measured in docs/measurements.md ("The DMP alone on
+the floating hand, against a perception error"), with the script that measures it: the box fails across
+the grasp first, the cylinder along the finger row from 2 cm. Moving the object, with the goal moved with
+it, costs nothing on the floating hand (``tests/test_demo.py``).
 """
 
 from __future__ import annotations

@@ -29,11 +29,11 @@ from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request
 from pydantic import BaseModel
 
 from common.messages import TaskSettings
-from common.operator import Demonstration
+from common.scripted_operator import Demonstration
 from common.service import bearer_guard
 from common.vocabulary import ObjectKindName
 from input_station.console import create_router as create_console_router
-from input_station.demos import MAX_FILE_BYTES
+from input_station.demo_files import MAX_FILE_BYTES
 from input_station.local_model import LocalModel
 from input_station.store import InputJob, InputStore
 from input_station.uploads import MULTIPART_OVERHEAD, DemonstrationUpload, Refused, spool_body

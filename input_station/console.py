@@ -53,8 +53,8 @@ from starlette.concurrency import run_in_threadpool
 
 from common import codec, frames
 from common.messages import JobRequest, TaskSettings
-from common.operator import Demonstration
 from common.scene import DEFAULT_HAND_POSE, FINGERS, resolve_object
+from common.scripted_operator import Demonstration
 from common.service import bearer_guard
 from common.vocabulary import DEFAULT_TASK, LEARNERS, OBJECT_KINDS, TASKS, ObjectKindName
 from input_station.device import FORCE_KEY, POSE_KEY, DeviceProtocolError, decode_force, encode_pose

@@ -1,6 +1,6 @@
 """The input-station daemon: encode demonstrations, send them with custody, keep the delayed view.
 
-- A demonstration (scripted, uploaded, or recorded) becomes a JobRequest (:mod:`input_station.demos`),
+- A demonstration (scripted, uploaded, or recorded) becomes a JobRequest (:mod:`input_station.demo_files`),
   is **stored before it is first sent**, and is re-sent with backoff until the avatar's JobAck arrives
   (docs/architecture.md#delivery-over-a-lossy-link).
 - Downlink statuses are whole snapshots: the freshest per job (highest ``seq``) is kept, with the local time
@@ -46,15 +46,15 @@ from common.messages import (
     WorldState,
 )
 from common.mujoco_log import LOG_NAME, reset_log, route_log
-from common.operator import Demonstration
 from common.scene import OBJECTS
+from common.scripted_operator import Demonstration
 from common.service import http_token
 from common.station import Refusal, Station
 from common.store_lock import StoreLock
 from common.transport import Received
 from input_station.api import create_app
 from input_station.config import InputConfig
-from input_station.demos import encode_job
+from input_station.demo_files import encode_job
 from input_station.haptics import DeviceStream
 from input_station.local_model import LocalModel
 from input_station.store import InputJob, InputStore

@@ -54,7 +54,7 @@ own, :mod:`input_station.haptic_process`): ``mmt/input/device/scene`` (station â
 ``mmt/input/device/loop`` (loop â†’ station, msgpack, once a second: the loop's own counters and the
 breakdown of its latency).
 
-The replay driver plays a demonstration file (CSV or NPZ, :mod:`input_station.demos`) or the scripted
+The replay driver plays a demonstration file (CSV or NPZ, :mod:`input_station.demo_files`) or the scripted
 operator through the stream in real time, optionally recording it into a job::
 
     python -m input_station.device replay FILE [--connect tcp/127.0.0.1:7461] [--rate HZ] [--record OBJECT]
@@ -82,7 +82,7 @@ import zenoh
 from numpy.typing import ArrayLike, NDArray
 
 from common import keys
-from common.operator import Demonstration
+from common.scripted_operator import Demonstration
 from common.vocabulary import LEARNERS
 from common.zenoh_config import INPUT_ENDPOINT, ZenohSettings, open_session, wait_matching
 
@@ -536,7 +536,7 @@ def replay(
 
 def load_demo(path: Path) -> Demonstration:
     """A CSV or NPZ demonstration file (by its suffix; CSV unless it ends in ``.npz``)."""
-    from input_station.demos import parse_csv, parse_npz
+    from input_station.demo_files import parse_csv, parse_npz
 
     data = path.read_bytes()
     return parse_npz(data) if path.suffix.lower() == ".npz" else parse_csv(data)
@@ -565,7 +565,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.scripted is not None:
-        from common.operator import scripted_demo
+        from common.scripted_operator import scripted_demo
 
         demo = scripted_demo(args.scripted, rate=args.rate or 1000.0)
     else:

@@ -67,7 +67,14 @@ from input_station.device import (
     decode_force,
     decode_pose,
 )
-from input_station.haptics import DeviceState, HapticParams, HapticRenderer, HapticService, LatencyLog
+from input_station.haptics import (
+    DeviceState,
+    HapticParams,
+    HapticRenderer,
+    HapticService,
+    LatencyLog,
+    state_snapshot,
+)
 
 if TYPE_CHECKING:
     from input_station.config import DeviceSettings
@@ -388,21 +395,7 @@ class HapticProcess:
         """As :meth:`HapticService.snapshot`; ``loop`` is the child's own breakdown (its latest report)."""
         now = self.clock()
         with self._lock:
-            s = self.state
-            out: dict[str, Any] = {
-                "device": None if s.device is None else [float(v) for v in s.device],
-                "proxy": None if s.proxy is None else [float(v) for v in s.proxy],
-                "grip": s.grip,
-                "force": [float(v) for v in s.force],
-                "depth": s.depth,
-                "contact": s.contact,
-                "grasp_fingers": list(s.grasp_fingers),
-                "touching": [f for i, f in enumerate(FINGERS) if s.touching >> i & 1],
-                "seq": s.seq,
-                "pose_age_s": None if s.at is None else now - s.at,
-                "world_seq": self.world_seq,
-                "world_age_s": None if self.world_stamp is None else now - self.world_stamp,
-            }
+            out = state_snapshot(self.state, now, self.world_seq, self.world_stamp)
             counters = dict(self.counters)
         child = self.loop_stats.get("counters") or {}
         counters["skipped"] = int(child.get("skipped", 0))

@@ -194,7 +194,7 @@ class HapticParams:
     margin: float = 0.002
     tolerance: float = 1e-4
     max_queries: int = 3
-    grasp_grip: float = 0.01  # common.operator.GRIP_START: closing has started
+    grasp_grip: float = 0.01  # common.scripted_operator.GRIP_START: closing has started
 
     @classmethod
     def from_settings(cls, s: DeviceSettings) -> HapticParams:
@@ -584,6 +584,27 @@ class DeviceState:
     at: float | None = None
 
 
+def state_snapshot(
+    s: DeviceState, now: float, world_seq: int | None, world_stamp: float | None
+) -> dict[str, Any]:
+    """The loop's state as the console and ``/device`` show it, the same whether the loop runs in a
+    thread (:class:`HapticService`) or in its own process (``input_station.haptic_process``)."""
+    return {
+        "device": None if s.device is None else [float(v) for v in s.device],
+        "proxy": None if s.proxy is None else [float(v) for v in s.proxy],
+        "grip": s.grip,
+        "force": [float(v) for v in s.force],
+        "depth": s.depth,
+        "contact": s.contact,
+        "grasp_fingers": list(s.grasp_fingers),
+        "touching": [f for i, f in enumerate(FINGERS) if s.touching >> i & 1],
+        "seq": s.seq,
+        "pose_age_s": None if s.at is None else now - s.at,
+        "world_seq": world_seq,
+        "world_age_s": None if world_stamp is None else now - world_stamp,
+    }
+
+
 class HapticService:
     """The device stream at the input station: subscribe to poses, render, answer with forces.
 
@@ -746,22 +767,8 @@ class HapticService:
         """The device's last pose, the proxy, the force, counters and the latency summary."""
         now = self.clock()
         with self._lock:
-            s = self.state
-            out: dict[str, Any] = {
-                "device": None if s.device is None else [float(v) for v in s.device],
-                "proxy": None if s.proxy is None else [float(v) for v in s.proxy],
-                "grip": s.grip,
-                "force": [float(v) for v in s.force],
-                "depth": s.depth,
-                "contact": s.contact,
-                "grasp_fingers": list(s.grasp_fingers),
-                "touching": [f for i, f in enumerate(FINGERS) if s.touching >> i & 1],
-                "seq": s.seq,
-                "pose_age_s": None if s.at is None else now - s.at,
-                "world_seq": self.world_seq,
-                "world_age_s": None if self.world_stamp is None else now - self.world_stamp,
-                "counters": {**self.counters, "skipped": self.slot.overwritten},
-            }
+            out = state_snapshot(self.state, now, self.world_seq, self.world_stamp)
+            out["counters"] = {**self.counters, "skipped": self.slot.overwritten}
         out["latency"] = self.latency.summary()
         out["loop"] = {"mode": "thread", **self.breakdown.summary()}
         out["objects"] = {n: [float(v) for v in p] for n, p in self.renderer.objects.items()}

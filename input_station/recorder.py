@@ -4,8 +4,8 @@ Between a record start and stop the haptic loop (:mod:`input_station.haptics`) h
 to the :class:`Recorder`: the device's stamp, the **virtual hand's** pose (the god-object, which stays on
 surfaces the device presses into) and the grip command. At stop the samples are resampled at the
 recording's fixed rate (linear interpolation on the device's own clock, angles unwrapped first) into a
-:class:`common.operator.Demonstration`, exactly what a demonstration file becomes
-(:mod:`input_station.demos`), and submitted as a job (``InputDaemon.submit``) with the object's pose as
+:class:`common.scripted_operator.Demonstration`, exactly what a demonstration file becomes
+(:mod:`input_station.demo_files`), and submitted as a job (``InputDaemon.submit``) with the object's pose as
 the operator felt it when the recording started (the haptic scene does not follow WorldState reports while
 recording).
 
@@ -31,8 +31,8 @@ import zenoh
 from numpy.typing import ArrayLike, NDArray
 
 from common.messages import TaskSettings
-from common.operator import Demonstration
 from common.scene import resolve_object
+from common.scripted_operator import Demonstration
 from input_station.device import RECORD_KEY, DeviceProtocolError, RecordCommand, RecordReply
 
 log = logging.getLogger(__name__)

@@ -5,7 +5,7 @@ motion with a grip channel. :func:`grip_changes` finds where the hand closes and
 crossing of the grip's midpoint with hysteresis (up through ``CLOSE_LEVEL``, down through
 ``OPEN_LEVEL``), and it spans from the last sample still within ``LEVEL_TOLERANCE`` of the level before
 to the first within it of the level after (for a single grasp exactly the samples
-``common.operator.split_demo`` cuts at). :func:`cut_steps` turns the changes into steps
+``common.scripted_operator.split_demo`` cuts at). :func:`cut_steps` turns the changes into steps
 (docs/architecture.md#tasks-of-several-steps):
 
 - a **grasp** step ends where the hand starts to close; its reference is the object the hand closes on,
@@ -22,7 +22,7 @@ to the first within it of the level after (for a single grasp exactly the sample
 
 A step's trajectory is the motion from where the step before it finished rising to where its own grip
 change starts; with or after the change comes a vertical rise (the lift, or the withdrawal) and, for the
-last step, a wait, measured from the height channel as ``common.operator.measure_lift`` does
+last step, a wait, measured from the height channel as ``common.scripted_operator.measure_lift`` does
 (:class:`common.sequence.StepTiming`). The rise of a step followed by another ends where the hand starts
 to move sideways (``RISE_SIDEWAYS``). Each step's trajectory is encoded as six DMPs, with its reference
 object and that object's pose when the step was demonstrated: :func:`encode_task` builds the JobRequest.
@@ -55,11 +55,11 @@ from common.messages import (
     TaskStep,
     task_problem,
 )
-from common.operator import Demonstration, measure_lift
 from common.scene import OBJECTS, PALM_HEIGHT, body_spec, support_top
+from common.scripted_operator import Demonstration, measure_lift
 from common.sequence import StepTiming as SimStepTiming
 from common.vocabulary import SCENE_OBJECTS, TASKS
-from input_station.demos import DemoFormatError, encode_job
+from input_station.demo_files import DemoFormatError, encode_job
 
 Array = NDArray[np.float64]
 CLOSE_LEVEL = 0.6  # the grip rising through this is a close …
@@ -367,9 +367,9 @@ def _after(
 ) -> tuple[SimStepTiming, int]:
     """A step's timing after its trajectory, and the sample where the next step's trajectory starts.
 
-    A grasp's rise is timed from the closed grip on (as ``common.operator.split_demo`` times the lift, so a
-    demonstration of one grasp gives its timing exactly); a place's from the start of the opening, because
-    the hand may start to withdraw while it opens."""
+    A grasp's rise is timed from the closed grip on (as ``common.scripted_operator.split_demo`` times the
+    lift, so a demonstration of one grasp gives its timing exactly); a place's from the start of the
+    opening, because the hand may start to withdraw while it opens."""
     begin = change.end if kind == "grasp" else change.start
     window = stop + 1 if last else _sideways(poses, change.end, stop)
     try:

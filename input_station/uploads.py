@@ -53,11 +53,11 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from common import codec
 from common.messages import JobRequest, TaskSettings
-from common.operator import Demonstration, scripted_demo, scripted_task_demo
 from common.scene import PADS, resolve_object
+from common.scripted_operator import Demonstration, scripted_demo, scripted_task_demo
 from common.vocabulary import OBJECT_KINDS, TASKS, ObjectKindName, TaskName
 from common.workspace import RECORDING_SLACK, PoseError, check_pose, check_poses
-from input_station.demos import (
+from input_station.demo_files import (
     DemoFormatError,
     DemoTooLarge,
     encode_job,

@@ -34,11 +34,11 @@ from schemathesis.core.result import Err
 from schemathesis.schemas import APIOperation, BaseSchema
 
 from avatar_station.render import RENDER_TIMEOUT
-from common.operator import Demonstration, scripted_demo
+from common.scripted_operator import Demonstration, scripted_demo
 from input_station.api import DemonstrationUpload, create_app
 from input_station.config import InputConfig
 from input_station.daemon import InputDaemon
-from input_station.demos import to_csv
+from input_station.demo_files import to_csv
 from input_station.scenario import Stack, http_json, wait_until
 
 EXAMPLES = 40

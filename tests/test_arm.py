@@ -10,8 +10,8 @@ import pytest
 
 from avatar_station.demo import main
 from common import arm, dmp
-from common.operator import scripted_demo, split_demo
 from common.scene import DEFAULT_HAND_POSE, OBJECTS, Scene, build_scene
+from common.scripted_operator import scripted_demo, split_demo
 from common.sim import GraspSimulator, GraspTiming, build_episode, evaluate, simulate_reference
 
 DemoSetup = tuple[dmp.Dmp, GraspTiming]

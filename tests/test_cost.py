@@ -7,8 +7,8 @@ import pytest
 
 from common import cost, dmp
 from common.cost import CostWeights, rollout_cost
-from common.operator import scripted_demo, split_demo
 from common.scene import OBJECTS
+from common.scripted_operator import scripted_demo, split_demo
 
 
 def _line(b: int = 2, n: int = 101, dt: float = 0.01, speed: float = 0.1) -> tuple[np.ndarray, float]:

@@ -4,7 +4,7 @@
   authentication, name
   verification, scouting off, timeouts from the stated one-way delay D) and carry exactly the ACL that
   ``site_access_control`` builds, which ``tests/test_security.py`` shows working.
-- Run as processes (``python -m common.router``) with certificates from ``deploy/make-certs.sh`` and the
+- Run as processes (``python -m common.zenoh_router``) with certificates from ``deploy/make-certs.sh`` and the
   stations' ``[zenoh]`` tables from ``deploy/config/*.toml`` (host-specific paths and names substituted),
   the two routers link and carry each direction, and refuse the wrong one.
 - The daemons' TOML examples validate against their pydantic models; the systemd units have what they
@@ -66,8 +66,8 @@ CONFIGS: dict[str, tuple[Path, type[DaemonConfig]]] = {
     "netem": (DEPLOY / "config" / "netem.toml", RelayConfig),
 }
 UNITS = {
-    "mmt-input-router": "common.router",
-    "mmt-avatar-router": "common.router",
+    "mmt-input-router": "common.zenoh_router",
+    "mmt-avatar-router": "common.zenoh_router",
     "mmt-input-station": "input-station",
     "mmt-avatar-station": "avatar-station",
     "mmt-netem": "netem",
@@ -251,8 +251,8 @@ def test_routers_and_stations_agree_on_the_delay() -> None:
 
 # ------------------------------------------------------------------------------------------- routers for real
 def start_router(daemon_process: DaemonLauncher, config: Path) -> DaemonProcess:
-    """``python -m common.router --config FILE`` as a child process, its log beside the file."""
-    return daemon_process("common.router", "--config", str(config), log=config.with_suffix(".log"))
+    """``python -m common.zenoh_router --config FILE`` as a child process, its log beside the file."""
+    return daemon_process("common.zenoh_router", "--config", str(config), log=config.with_suffix(".log"))
 
 
 def open_when_up(settings: ZenohSettings, router: DaemonProcess, timeout: float = 30.0) -> zenoh.Session:
@@ -358,7 +358,7 @@ def test_the_router_entry_refuses_what_is_not_a_router(tmp_path: Path) -> None:
         (tmp_path / "none.json5", "usable"),
     ):
         done = subprocess.run(
-            [sys.executable, "-m", "common.router", "--config", str(path)],
+            [sys.executable, "-m", "common.zenoh_router", "--config", str(path)],
             capture_output=True,
             text=True,
             timeout=60,
@@ -440,8 +440,8 @@ def test_systemd_units_have_what_a_daemon_needs(name: str) -> None:
     exec_start = s["ExecStart"].split()
     assert exec_start[0].startswith("/opt/mmt/venv/bin/")
     entry = UNITS[name]
-    if entry == "common.router":
-        assert exec_start[1:3] == ["-m", "common.router"]
+    if entry == "common.zenoh_router":
+        assert exec_start[1:3] == ["-m", "common.zenoh_router"]
     else:
         assert Path(exec_start[0]).name == entry
         scripts = (ROOT / "pyproject.toml").read_text()

@@ -14,7 +14,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from common.operator import Demonstration, scripted_demo
+from common.scripted_operator import Demonstration, scripted_demo
 from common.zenoh_config import ZenohSettings, free_loopback_endpoint, open_session
 from input_station import device as dev
 from input_station.config import DeviceSettings
@@ -183,7 +183,7 @@ def test_the_cli_replays_a_file_and_reports(
     import json
     from pathlib import Path
 
-    from input_station.demos import to_csv
+    from input_station.demo_files import to_csv
 
     endpoint, _ = station
     demo = scripted_demo("box", rate=100.0)

@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 
 from common import dmp
-from common.operator import scripted_demo, split_demo
 from common.scene import OBJECTS, Scene, build_scene
+from common.scripted_operator import scripted_demo, split_demo
 from common.sim import (
     LIFT_SUCCESS,
     GraspResult,

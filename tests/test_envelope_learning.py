@@ -20,8 +20,8 @@ from avatar_station.grasp_task import (
 from avatar_station.learning import LearningLoop, Policy
 from avatar_station.safety import SafetyLimits, check_deployment, check_deployments
 from common import dmp
-from common.operator import scripted_demo, split_demo
 from common.scene import DEFAULT_HAND_POSE, OBJECTS
+from common.scripted_operator import scripted_demo, split_demo
 
 BOX = OBJECTS["box"].default_pose
 

@@ -23,8 +23,8 @@ from avatar_station.evidence import (
 from avatar_station.farm import FarmConfig, InProcessEvaluator, ProcessFarm
 from avatar_station.grasp_task import GraspSetup, decode
 from common import dmp, frames
-from common.operator import scripted_demo, split_demo
 from common.scene import DEFAULT_HAND_POSE, OBJECTS, TIMESTEP, Scene, build_scene
+from common.scripted_operator import scripted_demo, split_demo
 from common.sim import GraspResult, GraspSimulator, GraspTiming, evaluate, finger_contacts
 
 BOX = OBJECTS["box"].default_pose

@@ -39,8 +39,8 @@ from avatar_station.farm import (
 from avatar_station.farm.scheduler import Farm
 from avatar_station.grasp_task import GraspLearning, GraspSetup, PerceptionUncertainty, grasp_problem
 from common import dmp
-from common.operator import scripted_demo, split_demo
 from common.scene import DEFAULT_HAND_POSE, OBJECTS
+from common.scripted_operator import scripted_demo, split_demo
 from common.settings import SettingsError, parse_toml
 from common.sim import GraspResult, GraspTiming
 

@@ -16,10 +16,10 @@ from avatar_station.safety import check_deployment
 from avatar_station.store import JobStore
 from common import codec, keys
 from common.messages import DmpSpec, JobRequest, TaskSettings
-from common.operator import scripted_demo
 from common.scene import OBJECTS
+from common.scripted_operator import scripted_demo
 from common.sim import GraspSimulator
-from input_station.demos import encode_job
+from input_station.demo_files import encode_job
 
 BOX = OBJECTS["box"].default_pose
 

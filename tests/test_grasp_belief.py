@@ -21,8 +21,8 @@ from avatar_station.grasp_task import (
     learn_grasp,
 )
 from common import dmp
-from common.operator import scripted_demo, split_demo
 from common.scene import DEFAULT_HAND_POSE, OBJECTS
+from common.scripted_operator import scripted_demo, split_demo
 from common.sim import GraspResult, GraspTiming
 
 BOX = OBJECTS["box"].default_pose

@@ -33,8 +33,8 @@ from avatar_station.learning import (
 from avatar_station.safety import check_deployment
 from common import dmp
 from common.cost import ACCEL_WEIGHT, TABLE_FORCE_LIMIT, acceleration_steps
-from common.operator import scripted_demo, split_demo
 from common.scene import DEFAULT_HAND_POSE, OBJECTS
+from common.scripted_operator import scripted_demo, split_demo
 from common.sim import GraspTiming
 
 BOX = OBJECTS["box"].default_pose

@@ -29,8 +29,8 @@ from avatar_station.farm import Evaluator, FarmConfig, FarmHealth, ProcessFarm
 from avatar_station.grasp_task import GraspLearning, GraspPlan, GraspSetup, PerceptionUncertainty, learn_grasp
 from common import dmp
 from common.cost import TABLE_FORCE_LIMIT
-from common.operator import scripted_demo, split_demo
 from common.scene import DEFAULT_HAND_POSE, OBJECTS
+from common.scripted_operator import scripted_demo, split_demo
 from common.sim import GraspResult, GraspTiming
 
 pytestmark = pytest.mark.slow

@@ -47,12 +47,12 @@ from avatar_station.farm import (
 )
 from common import codec, dmp, keys
 from common.messages import JobResult, TaskSettings
-from common.operator import scripted_demo, split_demo
 from common.scene import OBJECTS
+from common.scripted_operator import scripted_demo, split_demo
 from common.settings import parse_toml
 from common.transport import Transport
 from common.zenoh_config import ZenohSettings, free_loopback_endpoint, wait_matching
-from input_station.demos import encode_job
+from input_station.demo_files import encode_job
 from input_station.scenario import stop_process
 from tests.test_farm import RAY_TOKEN, Demo, _assert_identical, _batch, import_ray, kill_during_learning
 

@@ -10,8 +10,8 @@ import pytest
 from avatar_station.grasp_task import GraspSetup, PerceptionUncertainty
 from avatar_station.reach import OUT_OF_REACH, check_job
 from common import dmp
-from common.operator import scripted_demo, split_demo
 from common.scene import DEFAULT_HAND_POSE, OBJECTS
+from common.scripted_operator import scripted_demo, split_demo
 from input_station.scenario import RunOptions, Stack
 
 

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from common.messages import TaskSettings
-from common.operator import Demonstration, scripted_demo
 from common.scene import OBJECTS
+from common.scripted_operator import Demonstration, scripted_demo
 from input_station.device import DeviceClient, RecordCommand, RecordReply, replay
 from input_station.recorder import Recorder, RecordingError, RecordService, resample
 from input_station.scenario import RunOptions, Stack, http_json

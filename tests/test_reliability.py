@@ -23,10 +23,10 @@ from avatar_station.daemon import AvatarDaemon
 from common import codec, keys
 from common.custody import liveness_timeout
 from common.messages import JobRequest, JobResult, JobStatus, TaskSettings
-from common.operator import scripted_demo
+from common.scripted_operator import scripted_demo
 from common.transport import Transport
 from common.zenoh_config import ZenohSettings, free_loopback_endpoint, wait_matching
-from input_station.demos import encode_job
+from input_station.demo_files import encode_job
 from input_station.scenario import RunOptions, Stack, http_json, wait_until
 
 # A job that needs learning: the box moved (10, 5) cm and perceived 4 cm off across the fingers, and an

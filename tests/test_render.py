@@ -29,11 +29,11 @@ from avatar_station.daemon import AvatarDaemon
 from avatar_station.render import JobRenderer
 from common import codec, keys
 from common.messages import JobRequest
-from common.operator import scripted_demo
 from common.render import FRAME_SIZE, GAP, STRIP_MOMENTS
+from common.scripted_operator import scripted_demo
 from common.transport import Received, Transport
 from common.zenoh_config import ZenohSettings, wait_matching
-from input_station.demos import encode_job
+from input_station.demo_files import encode_job
 from input_station.scenario import Stack
 
 PNG = b"\x89PNG\r\n\x1a\n"

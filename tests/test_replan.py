@@ -26,12 +26,12 @@ from avatar_station.robot import Deployment, SimulatedRobot
 from avatar_station.store import JobStore
 from common import codec, keys
 from common.messages import TaskSettings
-from common.operator import scripted_demo
 from common.records import EVENT_DATA, BeliefUpdate
 from common.scene import OBJECTS
+from common.scripted_operator import scripted_demo
 from common.settings import SettingsError, parse_toml
 from common.sim import GraspTiming
-from input_station.demos import encode_job
+from input_station.demo_files import encode_job
 from input_station.scenario import attempt_log, story
 
 BOX = OBJECTS["box"].default_pose
@@ -251,7 +251,7 @@ def test_the_robot_evaluator_never_executes_a_rollout_the_envelope_refuses() -> 
     robot = SimulatedRobot(WorldSettings())
     demo = scripted_demo("box")
     from common import dmp as dmp_module
-    from common.operator import split_demo
+    from common.scripted_operator import split_demo
 
     reach, timing = split_demo(demo)
     policy = dmp_module.fit(reach.times, reach.poses)

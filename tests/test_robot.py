@@ -7,8 +7,8 @@ import numpy as np
 from avatar_station.config import WorldSettings
 from avatar_station.robot import SimulatedRobot
 from common import dmp
-from common.operator import scripted_demo, split_demo
 from common.scene import OBJECTS
+from common.scripted_operator import scripted_demo, split_demo
 from input_station.scenario import RunOptions, Stack
 
 

@@ -51,12 +51,12 @@ from avatar_station.robot_protocol import (
 )
 from common import codec, keys
 from common.messages import TaskSettings
-from common.operator import scripted_demo
 from common.scene import FINGERS, OBJECTS
+from common.scripted_operator import scripted_demo
 from common.sim import GraspTiming
 from common.transport import Transport
 from common.zenoh_config import ZenohSettings, free_loopback_endpoint, wait_matching
-from input_station.demos import encode_job
+from input_station.demo_files import encode_job
 from input_station.scenario import RunOptions, Stack, http_json, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]

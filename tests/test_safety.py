@@ -7,8 +7,8 @@ import pytest
 
 from avatar_station.safety import SafetyLimits, check_deployment, check_trajectory
 from common import dmp
-from common.operator import scripted_demo, split_demo
 from common.scene import TIMESTEP
+from common.scripted_operator import scripted_demo, split_demo
 
 
 @pytest.fixture(scope="module")

@@ -17,9 +17,9 @@ from avatar_station.safety import CHECK_STEP, SafetyLimits
 from avatar_station.store import JobStore
 from common import codec, keys
 from common.messages import DmpSpec, TaskSettings
-from common.operator import scripted_demo
+from common.scripted_operator import scripted_demo
 from common.sim import GraspTiming, commanded_poses
-from input_station.demos import encode_job
+from input_station.demo_files import encode_job
 
 
 class RecordingEvaluator(InProcessEvaluator):

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from common import dmp, frames
-from common.operator import scripted_task_demo
 from common.scene import OBJECTS, PADS, Scene
+from common.scripted_operator import scripted_task_demo
 from common.sequence import (
     PLACE_TOLERANCE,
     TILT_LIMIT,

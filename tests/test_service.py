@@ -15,10 +15,10 @@ import pytest
 
 from common import codec, keys
 from common.messages import DmpSpec, JobRequest, JobStatus
-from common.operator import scripted_demo
+from common.scripted_operator import scripted_demo
 from common.transport import Transport
 from common.zenoh_config import ZenohSettings, wait_matching
-from input_station.demos import encode_job
+from input_station.demo_files import encode_job
 from input_station.scenario import RunOptions, Stack, http_json
 
 # The job that needs a re-plan (the box moved, perceived 4 cm off) runs through the moon link as `make demo`

@@ -9,8 +9,8 @@ import pytest
 
 from common import dmp
 from common.cost import TABLE_FORCE_LIMIT
-from common.operator import scripted_demo, split_demo
 from common.scene import Scene, build_scene
+from common.scripted_operator import scripted_demo, split_demo
 from common.sim import (
     LIFT_SUCCESS,
     GraspSimulator,

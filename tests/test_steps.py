@@ -11,9 +11,9 @@ import pytest
 
 from common import codec
 from common.messages import MAX_TASK_STEPS, JobRequest
-from common.operator import Demonstration, TaskDemo, scripted_task_demo, split_demo
 from common.scene import OBJECTS, PADS, grasp_pose
-from input_station.demos import DemoFormatError, encode_job, from_arrays
+from common.scripted_operator import Demonstration, TaskDemo, scripted_task_demo, split_demo
+from input_station.demo_files import DemoFormatError, encode_job, from_arrays
 from input_station.steps import TaskError, cut_steps, encode_task, grip_changes, task_kind_of
 
 

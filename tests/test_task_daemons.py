@@ -16,10 +16,10 @@ import pytest
 
 from common import codec, keys
 from common.messages import MAX_TASK_STEPS, JobStatus
-from common.operator import scripted_task_demo
+from common.scripted_operator import scripted_task_demo
 from common.transport import Transport
 from common.zenoh_config import ZenohSettings, wait_matching
-from input_station.demos import to_csv
+from input_station.demo_files import to_csv
 from input_station.scenario import Stack, http_json, wait_until
 from input_station.steps import encode_task
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from avatar_station.demo import main
-from common.operator import scripted_task_demo
+from common.scripted_operator import scripted_task_demo
 from common.sequence import PLACE_TOLERANCE
 
 ROOT = Path(__file__).resolve().parents[1]

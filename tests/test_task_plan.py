@@ -25,7 +25,7 @@ from avatar_station.task_plan import (
     task_world,
 )
 from common.messages import JobRequest
-from common.operator import TaskDemo, scripted_task_demo
+from common.scripted_operator import TaskDemo, scripted_task_demo
 from common.sequence import PLACE_TOLERANCE, TOWER_DWELL
 from input_station.steps import encode_task
 

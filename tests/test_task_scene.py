@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.operator import (
+from common.scene import OBJECTS, PADS, build_scene, support_top
+from common.scripted_operator import (
     PLACE_FLOOR,
     PLACE_GAP,
     TOWER,
@@ -13,7 +14,6 @@ from common.operator import (
     place_pose,
     scripted_task_demo,
 )
-from common.scene import OBJECTS, PADS, build_scene, support_top
 from common.sequence import TaskWorld
 from common.vocabulary import SCENE_OBJECTS, STEP_KINDS, TASKS, SceneObject, TaskKind
 

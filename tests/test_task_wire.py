@@ -13,9 +13,9 @@ from pydantic import ValidationError
 from avatar_station.intake import Accepted, parse_job_request
 from common import codec, keys
 from common import messages as m
-from common.operator import scripted_task_demo
+from common.scripted_operator import scripted_task_demo
 from common.vocabulary import TASKS
-from input_station.demos import encode_job
+from input_station.demo_files import encode_job
 from input_station.steps import encode_task
 
 MAX_SIZE = codec.DEFAULT_MAX_SIZE

@@ -10,7 +10,7 @@ This is the deployment ``deploy/`` and ``docs/deploy.md`` describe, with the fil
 - Certificates from ``deploy/make-certs.sh``. In each namespace a Zenoh router runs from
   ``deploy/zenoh/<site>-router.json5`` (only the certificate folder substituted; it listens on
   ``tls/0.0.0.0:7447`` as written, i.e. on the namespace's veth address) exactly as the systemd unit runs
-  it (``python -m common.router --config``), and the site's station daemon from
+  it (``python -m common.zenoh_router --config``), and the site's station daemon from
   ``deploy/config/<site>-station.toml`` (certificate and state folders substituted, an HTTP token set as
   the install step says) as a TLS client of its own site's router. The operator site's router dials the
   remote site's over TLS with mutual authentication.
@@ -455,7 +455,7 @@ def run_job_across(hosts: TwoHosts, *, delay_scenario: str | None = None, relay:
     certs = make_certs(hosts)
     token = secrets.token_urlsafe(24)
     dial_port = None if delay_scenario is None else apply_delay(hosts, delay_scenario)
-    router = [sys.executable, "-m", "common.router", "--config"]  # as mmt-*-router.service runs it
+    router = [sys.executable, "-m", "common.zenoh_router", "--config"]  # as mmt-*-router.service runs it
     d = _stated_delay()
     # The order of the systemd units: the far router first (the operator site's router dials it), each
     # station after its own router.

@@ -19,12 +19,12 @@ import httpx
 import numpy as np
 import pytest
 
-from common.operator import scripted_demo
+from common.scripted_operator import scripted_demo
 from common.zenoh_config import ZenohSettings, free_loopback_endpoint
 from input_station.config import InputConfig, InputHttp
 from input_station.daemon import InputDaemon
-from input_station.demos import MAX_FILE_BYTES, to_csv
-from tests.test_input_demos import _npy_header
+from input_station.demo_files import MAX_FILE_BYTES, to_csv
+from tests.test_demo_files import _npy_header
 
 TOKEN = "t0ken"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}

@@ -22,8 +22,8 @@ from avatar_station.learning import LearningLoop, LoopSettings, learner_implemen
 from avatar_station.learning.viapoint import standard_problem
 from common import codec
 from common.messages import JobRequest, TaskSettings
-from common.operator import scripted_demo
 from common.scene import OBJECTS, resolve_object
+from common.scripted_operator import scripted_demo
 from common.vocabulary import (
     FINAL_STATES,
     LEARNERS,
@@ -39,7 +39,7 @@ from common.vocabulary import (
 from input_station import device
 from input_station import scenario as scenario_cli
 from input_station.config import InputConfig
-from input_station.demos import encode_job
+from input_station.demo_files import encode_job
 
 # A learner that is not part of the project: it moves the policy a fraction of the way towards the
 # cheapest roll-out (weights and goal). Its module follows the learner contract: SETTINGS and UPDATE.

@@ -11,7 +11,7 @@ import pytest
 from avatar_station.intake import Accepted, Rejected, parse_job_request
 from common import codec, keys
 from common.messages import DmpSpec, JobRequest, WorldState
-from common.operator import scripted_demo
+from common.scripted_operator import scripted_demo
 from common.workspace import (
     MAX_ANGLE,
     RECORDING_SLACK,
@@ -22,7 +22,7 @@ from common.workspace import (
     check_poses,
     in_workspace,
 )
-from input_station.demos import encode_job
+from input_station.demo_files import encode_job
 from input_station.local_model import LocalModel
 
 BOX = [0.0, 0.0, 0.035, 0.0, 0.0, 0.0]

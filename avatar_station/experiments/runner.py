@@ -44,8 +44,8 @@ from avatar_station.grasp_task import (
 from avatar_station.learning import LearningLoop, Policy, TaskResult
 from avatar_station.learning.rollouts import control_costs
 from common import dmp
-from common.operator import scripted_demo, split_demo
 from common.scene import DEFAULT_HAND_POSE, OBJECTS, resolve_object
+from common.scripted_operator import scripted_demo, split_demo
 from common.sim import GraspTiming
 from common.vocabulary import LEARNERS
 

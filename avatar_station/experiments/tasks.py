@@ -49,7 +49,7 @@ from avatar_station.task_plan import (
     task_steps,
     task_world,
 )
-from common.operator import TaskDemo, scripted_task_demo
+from common.scripted_operator import TaskDemo, scripted_task_demo
 from common.sequence import TaskWorld
 from common.vocabulary import LEARNERS
 from input_station.steps import encode_task

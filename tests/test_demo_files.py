@@ -11,8 +11,8 @@ import pytest
 
 from common import codec
 from common.messages import JobRequest, TaskSettings
-from common.operator import Demonstration, scripted_demo
-from input_station.demos import (
+from common.scripted_operator import Demonstration, scripted_demo
+from input_station.demo_files import (
     MAX_NPZ_BYTES,
     DemoFormatError,
     DemoTooLarge,

@@ -16,7 +16,7 @@ decompressed or allocated, so a zip bomb or a 700-byte file claiming a 10¹² el
 (:mod:`common.workspace`, checked by :func:`encode_job`).
 
 A demonstration is the tool point's approach, closing and lift. Encoding splits it where the grip starts to
-close (:func:`common.operator.split_demo`): the reach becomes six DMPs (``common.dmp.fit``), the rest
+close (:func:`common.scripted_operator.split_demo`): the reach becomes six DMPs (``common.dmp.fit``), the rest
 becomes the grasp timing. The JobRequest carries both, the object's pose as the operator saw it, and the
 task settings.
 """
@@ -36,7 +36,7 @@ from numpy.typing import ArrayLike
 
 from common import dmp, keys
 from common.messages import MAX_DURATION, DmpSpec, GraspTiming, JobRequest, TaskSettings
-from common.operator import Demonstration, split_demo
+from common.scripted_operator import Demonstration, split_demo
 from common.workspace import RECORDING_SLACK, PoseError, check_pose, check_poses
 
 COLUMNS = ("t", "x", "y", "z", "roll", "pitch", "yaw", "grip")

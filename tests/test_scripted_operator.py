@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import common.operator as operator_module
-from common.operator import OperatorTiming, scripted_demo, split_demo
+import common.scripted_operator as operator_module
 from common.scene import DEFAULT_HAND_POSE, GRASP_CLEARANCE, OBJECTS, grasp_pose
+from common.scripted_operator import OperatorTiming, scripted_demo, split_demo
 from common.sim import GraspTiming
 
 BOX = OBJECTS["box"].default_pose

@@ -1,4 +1,4 @@
-"""``python -m common.router --config FILE``: a Zenoh router from a JSON5 config file.
+"""``python -m common.zenoh_router --config FILE``: a Zenoh router from a JSON5 config file.
 
 No ``zenohd`` binary is needed: a Python process that opens a session in ``mode: "router"`` is a full
 Zenoh router (docs/architecture.md#constraints-the-code-is-built-around). This is what each site's router runs
