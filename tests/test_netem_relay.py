@@ -73,6 +73,10 @@ class Inbox:
             assert ok, f"nothing matching arrived within {timeout} s; got {[g.key for g in self.items]}"
             return next(g for g in self.items if pred(g))
 
+    def has(self, key: str, timeout: float) -> bool:
+        with self._cond:
+            return self._cond.wait_for(lambda: any(g.key == key for g in self.items), timeout)
+
     def wait_any(self, timeout: float) -> bool:
         with self._cond:
             return self._cond.wait_for(lambda: bool(self.items), timeout)
@@ -98,6 +102,16 @@ class Sites:
         return pub
 
 
+def _until_crossed(session: zenoh.Session, far: Inbox, key: str, timeout: float = 60.0) -> None:
+    """Publish on ``key`` every half second until the far side's inbox has it."""
+    deadline = time.monotonic() + timeout
+    while True:
+        session.put(key, b"ready")
+        if far.has(key, 0.5):
+            return
+        assert time.monotonic() < deadline, f"{key} never crossed the relay within {timeout} s"
+
+
 @pytest.fixture(scope="module")
 def sites() -> Iterator[Sites]:
     e_in, e_av = free_loopback_endpoint(), free_loopback_endpoint()
@@ -118,6 +132,11 @@ def sites() -> Iterator[Sites]:
     relay = Relay(config, scenario).start()
     try:
         assert relay.wait_far_side("up", 10.0) and relay.wait_far_side("down", 10.0)
+        # A station's publisher matches its own session's subscriber at once, so matching alone does not
+        # say the relay's subscriber is known on the near side: on a loaded machine the first sample of a
+        # test went to the local subscriber only. Ping each direction until it crosses.
+        _until_crossed(inp, at_avatar, "mmt/up/ready")
+        _until_crossed(ava, at_input, "mmt/down/ready")
         yield Sites(inp, ava, at_input, at_avatar, relay)
     finally:
         relay.close()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import queue
 import statistics
 import time
 import urllib.error
@@ -96,10 +97,13 @@ def test_malformed_uplink_messages_are_rejected_with_a_reason_and_the_next_job_s
             assert wait_matching(pub, 10.0), "the relay's uplink subscriber is not visible"
             pub.put(payload)
         rejected: dict[str, str] = {}
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + 120  # a few seconds alone; a loaded machine stalls the daemons
         ids = {job_id: reason for reason, (job_id, _) in bad.items()}
         while len(rejected) < len(bad) and time.monotonic() < deadline:
-            item = probe.inbox.get(timeout=max(deadline - time.monotonic(), 0.1))
+            try:
+                item = probe.inbox.get(timeout=max(deadline - time.monotonic(), 0.1))
+            except queue.Empty:
+                break
             if item is None:
                 break
             status = codec.decode(item.payload, expect=JobStatus)
