@@ -450,3 +450,34 @@ def _teach(
             f"\nconsole screenshots: {', '.join(map(str, shots))}; input → answer drawn "
             f"p50 {np.percentile(lat, 50):.0f} ms, p99 {np.percentile(lat, 99):.0f} ms over {lat.size} inputs"
         )
+
+
+def test_the_console_tells_what_a_failed_attempt_taught(chromium: str, three: Path, tmp_path: Path) -> None:
+    """The ``make demo`` job (box moved (10, 5) cm, perceived 4 cm off) on the ``lan`` link: its first
+    deployment fails, the avatar re-plans from the attempt's evidence and the second succeeds. The job's
+    card on the page shows the attempt it is on and the one-line story of what the failed attempt taught,
+    as the delayed status carried it, and the avatar's own record agrees."""
+    opts = RunOptions("lan", workers=0, quiet=True, shift=(0.10, 0.05), uncertainty=0.04, seed=2)
+    stack = Stack(opts)
+    try:
+        with stack:
+            browser = Browser(chromium, Path(tempfile.mkdtemp(dir=tmp_path)))
+            try:
+                browser.call("Page.navigate", url=f"{stack.input_url}/#token={stack.token}")
+                browser.wait_for("document.body.dataset.ready === 'true'", "the scene", 120)
+                job_id = stack.submit("box", seed=2)["job_id"]
+                card = f"document.querySelector('.job[data-job-id=\"{job_id}\"]')"
+                browser.wait_for(f"{card} && {card}.dataset.state === 'succeeded'", "the job succeed", 300)
+                fields = browser.js(f"{card}.querySelector('.fields').textContent")
+                assert browser.exceptions() == [] and browser.js("mmt.errors") == []
+            finally:
+                browser.close()
+            view = stack.input_job(job_id)
+            summary = stack.avatar_job(job_id)["summary"]
+    finally:
+        stack.cleanup()
+    attempts = summary["attempts"]
+    assert len(attempts) >= 2 and attempts[0]["deployment"]["success"] is False, "premise: a re-plan"
+    story = view["status"]["story"]
+    assert story and "belief" in story, story
+    assert f"attempt {len(attempts)}" in fields and f"story {story}" in fields, fields
