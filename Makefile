@@ -5,7 +5,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install demo grasp-demo test slow bench experiments experiments-full lint clean
+.PHONY: install demo grasp-demo test slow bench experiments experiments-full lint schemas clean
 
 $(STAMP): pyproject.toml input_station/console/package-lock.json $(wildcard scripts/*.sh)
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -55,6 +55,11 @@ experiments: $(STAMP)
 
 experiments-full: $(STAMP)
 	MUJOCO_GL=egl $(VENV)/bin/mmt-experiment all --render --out out/experiments-full
+
+# The wire contract's machine-readable files (docs/wire.md#schemas), generated from common.messages;
+# tests/test_wire_schema.py fails when the committed ones are stale.
+schemas: $(STAMP)
+	$(PY) -m common.wire_schema schemas
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -57,7 +57,8 @@ from avatar_station.robot_client import (
 from avatar_station.store import JobRecord, JobStore
 from common import keys
 from common.custody import Outbox
-from common.messages import JobAck, JobCancel, JobResult, JobState, JobStatus, ResultAck, WorldState
+from common.dmp import Dmp
+from common.messages import DmpSpec, JobAck, JobCancel, JobResult, JobState, JobStatus, ResultAck, WorldState
 from common.mujoco_log import LOG_NAME, reset_log, route_log
 from common.records import FarmView, Health, JobSummary, LinkView, PeerView, RobotView, RobotWait, Timings
 from common.service import http_token
@@ -318,9 +319,15 @@ class AvatarDaemon(Station):
         self.publish_job(rec)
 
     def _on_cancel(self, msg: JobCancel) -> None:
+        if self.store.get(msg.job_id) is None:
+            log.info("ignored a JobCancel for job %s, which this avatar does not hold", msg.job_id)
+            return
         self.cancel(msg.job_id, msg.reason or "cancelled by the operator")
 
     def _on_result_ack(self, msg: ResultAck) -> None:
+        if self.store.get(msg.job_id) is None:
+            log.info("ignored a ResultAck for job %s, which this avatar does not hold", msg.job_id)
+            return
         self.store.acknowledge_result(msg.job_id)
         with self._lock:
             self.results.acknowledge(msg.job_id)
@@ -348,6 +355,7 @@ class AvatarDaemon(Station):
                 best_cost=s.best_cost,
                 fingers=s.fingers,
                 error=_clip(s.error or (f"waiting for the robot: {s.robot_wait}" if s.robot_wait else None)),
+                reason=s.reason if rec.state is JobState.REJECTED else None,
                 attempt=len(s.attempts),
                 story=_clip(attempt_story(s)),
             ),
@@ -370,7 +378,30 @@ class AvatarDaemon(Station):
             update_count=s.updates,
             best_cost=s.best_cost,
             error=_clip(s.error),
+            dmp=self._deployed_dmp(rec),
+            reason=s.reason if rec.state is JobState.REJECTED else None,
         )
+
+    def _deployed_dmp(self, rec: JobRecord) -> DmpSpec | None:
+        """The DMP the job's last deployment executed (its ``policy-<attempt>`` artifact), or None."""
+        deployed = [a.attempt for a in rec.summary.attempts if a.deployment is not None]
+        if not deployed:
+            return None
+        data = self.store.artifact(rec.job_id, f"policy-{deployed[-1]}")
+        if data is None:
+            log.warning(
+                "job %s: no stored policy for attempt %d; its result carries no dmp", rec.job_id, deployed[-1]
+            )
+            return None
+        try:
+            return DmpSpec.from_dmp(Dmp.from_arrays(data))
+        except ValueError as exc:
+            log.warning(
+                "job %s: its deployed policy does not fit the wire (%s); no dmp in the result",
+                rec.job_id,
+                exc,
+            )
+            return None
 
     # ------------------------------------------------------------------ control (API)
     def cancel(self, job_id: str, reason: str) -> JobRecord | None:

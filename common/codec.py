@@ -1,7 +1,9 @@
 """Bytes on the wire: msgpack with NumPy arrays, a size limit, and one error type for every bad input.
 
-A message is one msgpack map: the model's fields (``schema_version`` and ``type`` among them), nested
-models as maps, and arrays as msgpack extension type 1 holding the raw little-endian bytes::
+A message is one msgpack map with ``str`` keys: the model's fields (``schema_version`` and ``type`` among
+them; ``schema_minor`` left out when it is 0, so a 1.0 or 2.0 message is byte for byte what builds before
+minors wrote), nested models as maps, and arrays as msgpack extension type 1 holding the raw little-endian
+bytes (docs/wire.md#encoding)::
 
     ext 1 payload = dtype code (u8) · ndim (u8) · ndim × length (u32 LE) · C-order data
 
@@ -18,7 +20,8 @@ reason             when
 ``too_large``      more bytes than the limit (checked before parsing; also refused by :func:`encode`)
 ``malformed``      not bytes, not msgpack, truncated, trailing bytes, non-UTF-8 text, bad array payload
 ``not_a_message``  the top level is not a map
-``schema_version`` ``schema_version`` missing or not one of :data:`~common.messages.SUPPORTED_VERSIONS`
+``schema_version`` ``schema_version`` missing or not one of :data:`~common.messages.SUPPORTED_VERSIONS`,
+                   or ``schema_minor`` not a non-negative integer
 ``unknown_type``   ``type`` missing or not a known message class
 ``unexpected_type`` a known message, but not one the caller said it expects
 ``bad_array``      an array of the wrong shape or dtype (e.g. weights that are not ``(6, K)``)
@@ -26,11 +29,18 @@ reason             when
 ``invalid``        anything else the model refuses: missing field, wrong type, out of range, bad id
 ``unencodable``    (:func:`encode` only) not a message, or a value msgpack cannot carry
 =================  ==============================================================================
+
+Versions (docs/wire.md#versions): a message of a newer minor of a major this build reads than the build
+knows (:data:`~common.messages.KNOWN_MINORS`) may carry optional fields this build does not know: they are
+dropped before validation, and each (message type, field path) is logged once per process. A message of
+a minor this build knows is held to its fields exactly (an unknown field is ``invalid``).
 """
 
 from __future__ import annotations
 
+import logging
 import struct
+import threading
 from enum import StrEnum
 from typing import Any, Final, TypeVar, overload
 
@@ -38,7 +48,9 @@ import msgpack
 import numpy as np
 from pydantic import ValidationError
 
-from common.messages import MESSAGE_TYPES, SUPPORTED_VERSIONS, WireMessage
+from common.messages import KNOWN_MINORS, MAX_MINOR, MESSAGE_TYPES, SUPPORTED_VERSIONS, WireMessage, WireModel
+
+log = logging.getLogger(__name__)
 
 DEFAULT_MAX_SIZE: Final = 64 * 1024
 """Default limit on an encoded message, bytes. A K = 50 JobRequest is about 3.5 KB."""
@@ -87,8 +99,11 @@ def encode(message: WireMessage, *, max_size: int = DEFAULT_MAX_SIZE) -> bytes:
     """The msgpack bytes of ``message``; :class:`WireError` if it is not a message or exceeds ``max_size``."""
     if not isinstance(message, WireMessage):
         raise WireError(Reason.UNENCODABLE, f"not a wire message: {type(message).__name__}")
+    fields = message.model_dump()
+    if fields.get("schema_minor") == 0:
+        del fields["schema_minor"]
     try:
-        data = msgpack.packb(message.model_dump(), default=_pack_default, use_bin_type=True)
+        data = msgpack.packb(fields, default=_pack_default, use_bin_type=True)
     except (TypeError, ValueError, OverflowError) as exc:
         raise WireError(Reason.UNENCODABLE, f"cannot encode {type(message).__name__}: {exc}") from exc
     if len(data) > max_size:
@@ -197,25 +212,114 @@ def _decode(data: Any, expect: Any, max_size: int) -> Any:
         raise WireError(Reason.MALFORMED, f"not valid msgpack ({type(exc).__name__}: {exc})") from exc
     if not isinstance(obj, dict):
         raise WireError(Reason.NOT_A_MESSAGE, f"a message is a map, got a {type(obj).__name__}")
+    _check_keys(obj, "")
     version = obj.get("schema_version")
     if type(version) is not int or version not in SUPPORTED_VERSIONS:
         supported = ", ".join(map(str, SUPPORTED_VERSIONS))
+        what = "missing" if version is None else f"{version!r}"
+        if type(version) is int:
+            what = f"{version} (a major this build does not read; a different major is incompatible)"
         raise WireError(
             Reason.SCHEMA_VERSION,
-            f"schema_version {version!r} is not one of the supported {supported}",
+            f"schema_version {what} is not one of the supported majors {supported}",
             "schema_version",
+        )
+    minor = obj.get("schema_minor", 0)
+    if type(minor) is not int or not 0 <= minor <= MAX_MINOR:
+        raise WireError(
+            Reason.SCHEMA_VERSION,
+            f"schema_minor {minor!r} is not an integer from 0 to {MAX_MINOR}",
+            "schema_minor",
         )
     tag = obj.get("type")
     cls = MESSAGE_TYPES.get(tag) if isinstance(tag, str) else None
     if cls is None:
-        raise WireError(Reason.UNKNOWN_TYPE, f"unknown message type {str(tag)[:64]!r}", "type")
+        hint = " (sent as msgpack bin; text is str)" if isinstance(tag, bytes) else ""
+        raise WireError(Reason.UNKNOWN_TYPE, f"unknown message type {str(tag)[:64]!r}{hint}", "type")
     if expect is not None and not issubclass(cls, expect):
         names = [c.__name__ for c in (expect if isinstance(expect, tuple) else (expect,))]
         raise WireError(Reason.UNEXPECTED_TYPE, f"got {cls.__name__}, expected {' or '.join(names)}", "type")
+    if minor > KNOWN_MINORS[version]:
+        obj = _drop_unknown(cls, obj, cls.__name__, f"{version}.{minor}")
     try:
         return cls.model_validate(obj)
     except ValidationError as exc:
         raise _from_validation(cls.__name__, exc) from exc
+
+
+def _check_keys(obj: Any, path: str, depth: int = 0) -> None:
+    """Every map key is text: a msgpack ``bin`` key (bytes) is ``malformed``, named, never mistaken for a
+    missing field."""
+    if depth > 64:
+        return  # msgpack's own nesting limit stops deeper input; the model refuses what is left
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            if not isinstance(k, str):
+                kind = "msgpack bin (bytes)" if isinstance(k, bytes) else type(k).__name__
+                where = f" in {path}" if path else ""
+                raise WireError(
+                    Reason.MALFORMED,
+                    f"map key {str(k)[:64]}{where} is {kind}; map keys must be msgpack str (UTF-8 text)",
+                    path or None,
+                )
+            _check_keys(v, f"{path}.{k}" if path else k, depth + 1)
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj[:MAX_CHECKED_ITEMS]):
+            _check_keys(v, f"{path}.{i}", depth + 1)
+
+
+MAX_CHECKED_ITEMS: Final = 4096
+
+_ignored_lock = threading.Lock()
+_ignored: set[tuple[str, str]] = set()
+"""(message type, field path) of every unknown field already logged (each is logged once)."""
+
+
+def _drop_unknown(model: type[WireModel], obj: dict[str, Any], path: str, version: str) -> dict[str, Any]:
+    """``obj`` without the fields ``model`` does not know, at every level (a newer minor's optional
+    fields), each logged the first time it is seen."""
+    out: dict[str, Any] = {}
+    for key, value in obj.items():
+        field = model.model_fields.get(key)
+        if field is None:
+            _log_ignored(path.split(".", 1)[0], f"{path}.{key}", version)
+            continue
+        nested = _nested_model(field.annotation)
+        if nested is not None and isinstance(value, dict):
+            value = _drop_unknown(nested, value, f"{path}.{key}", version)
+        elif nested is not None and isinstance(value, list):
+            value = [
+                _drop_unknown(nested, v, f"{path}.{key}", version) if isinstance(v, dict) else v
+                for v in value
+            ]
+        out[key] = value
+    return out
+
+
+def _nested_model(annotation: Any) -> type[WireModel] | None:
+    """The wire model a field holds (itself, optional, or in a tuple), or None."""
+    if isinstance(annotation, type) and issubclass(annotation, WireModel):
+        return annotation
+    for arg in getattr(annotation, "__args__", ()) or ():
+        found = _nested_model(arg)
+        if found is not None:
+            return found
+    origin = getattr(annotation, "__origin__", None)
+    return _nested_model(origin) if origin is not None and origin is not annotation else None
+
+
+def _log_ignored(type_name: str, field: str, version: str) -> None:
+    with _ignored_lock:
+        if (type_name, field) in _ignored or len(_ignored) > 10_000:
+            return
+        _ignored.add((type_name, field))
+    log.warning(
+        "ignored field %s of a %s message: version %s is newer than this build knows, and a newer minor's "
+        "fields are optional (logged once)",
+        field[:200],
+        type_name,
+        version,
+    )
 
 
 def _ext_hook(code: int, payload: bytes) -> Any:

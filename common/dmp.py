@@ -151,7 +151,11 @@ class Dmp:
 
     ``weights`` is ``(6, K)``; ``start`` and ``goal`` are the demonstrated start and goal poses; ``dt`` is
     the step of roll-outs (that of the resampled demonstration). ``demo_amplitude`` is ``goal − start`` at
-    fit time, used only by the scaled formulation.
+    fit time. Both formulations use it: the goal filter starts the goal at ``y0 + k ⊙ demo_amplitude``
+    (so a roll-out to the demonstrated goal has no step, and a moved goal only the difference), and the
+    scaled formulation's ``k`` divides by it. Zeros would make the whole start-to-goal offset a step at
+    t = 0 (an acceleration jump of α β Δ / τ²), which the safety envelope refuses; leaving it out of
+    :meth:`from_arrays` gives ``goal − start``, the value ``fit`` sets.
     """
 
     weights: Array
@@ -346,7 +350,11 @@ class Dmp:
             duration=float(d["duration"]),  # type: ignore[arg-type]
             dt=float(d["dt"]),  # type: ignore[arg-type]
             params=params,
-            demo_amplitude=np.zeros(N_DIMS) if amplitude is None else np.asarray(amplitude, dtype=float),
+            demo_amplitude=(
+                np.asarray(d["goal"], dtype=float) - np.asarray(d["start"], dtype=float)
+                if amplitude is None
+                else np.asarray(amplitude, dtype=float)
+            ),
         )
 
 

@@ -9,13 +9,17 @@ validated; in JSON mode they serialise as nested lists.
 Times are seconds: ``*_at`` fields and ``sent_at`` are the sender's wall clock (Unix time); durations are
 positive seconds. Poses are 6-D ``(x, y, z, roll, pitch, yaw)`` in metres and radians, in the world frame.
 
-Schema versions (:data:`SCHEMA_VERSION`, :data:`SUPPORTED_VERSIONS`): version 2 adds tasks of several
-steps to the :class:`JobRequest` (``task_kind``, ``object_name``, ``then``:
-docs/architecture.md#tasks-of-several-steps); every other message
-is field for field what it was in version 1. A decoder accepts both versions, so an older input station's
-single-grasp JobRequest (version 1) is still accepted; a version-1 message cannot carry the version-2
-fields (it is refused if it tries). :meth:`WireMessage.at_version` stamps a message with another supported
-version (e.g. to answer a peer in the version it speaks), refusing what that version cannot carry.
+Versions (docs/wire.md#versions): ``schema_version`` is the major, ``schema_minor`` the minor (absent: 0).
+A minor adds only optional fields whose absence keeps a message's meaning, so a reader of an older minor
+may drop them: :mod:`common.codec` accepts a newer minor of a major it reads, ignores the fields it does
+not know and logs each once. Anything else is a new major, and a major this build does not read is refused
+(``schema_version``). This build writes :data:`SCHEMA_VERSION`. :data:`SCHEMA_MINOR` and reads the majors in
+:data:`SUPPORTED_VERSIONS`: 1 (1.0, a single grasp) and 2 (2.0 adds tasks of several steps to the
+:class:`JobRequest`: ``task_kind``, ``object_name``, ``then``, docs/architecture.md#tasks-of-several-steps,
+which a single-grasp reader must not ignore, hence a major; 2.1 adds the rejection ``reason`` code to
+:class:`JobStatus` and :class:`JobResult`). A version-1 message cannot carry the version-2 fields (it is
+refused if it tries). :meth:`WireMessage.at_version` stamps a message with another supported major (e.g.
+to answer a peer in the version it speaks), refusing what that version cannot carry.
 
 Uplink (input → avatar): :class:`JobRequest`, :class:`JobCancel`, :class:`ResultAck`, :class:`Heartbeat`.
 Downlink (avatar → input): :class:`JobAck`, :class:`JobStatus`, :class:`JobResult`, :class:`WorldState`,
@@ -26,7 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import TYPE_CHECKING, Annotated, Any, Final, Literal
+from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Final, Literal
 
 import numpy as np
 from pydantic import (
@@ -64,9 +68,15 @@ if TYPE_CHECKING:
     from common.sim import GraspTiming as SimGraspTiming
 
 SCHEMA_VERSION: Final = 2
-"""The version this build writes (module docstring)."""
+"""The major version this build writes (module docstring)."""
+SCHEMA_MINOR: Final = 1
+"""The minor version this build writes (of :data:`SCHEMA_VERSION`)."""
 SUPPORTED_VERSIONS: Final = (1, 2)
-"""The versions this build reads: 1 (a single grasp) and 2 (tasks of several steps)."""
+"""The majors this build reads: 1 (a single grasp) and 2 (tasks of several steps)."""
+KNOWN_MINORS: Final[dict[int, int]] = {1: 0, 2: SCHEMA_MINOR}
+"""The newest minor this build knows of each major it reads: a message of a newer minor may carry
+optional fields this build does not know (ignored, ``common.codec``)."""
+MAX_MINOR: Final = 2**31 - 1
 MAX_TASK_STEPS: Final = 8
 """Most steps a task may have (four picks and places): bounds the avatar's planning per job."""
 N_DIMS: Final = 6
@@ -82,6 +92,28 @@ bytes per entry at its peak), so without it K = 500 at 200,000 steps would make 
 avatar over 2 GB and 10 s at intake."""
 MAX_TEXT: Final = 2000
 MAX_ENTRIES: Final = 256
+
+REJECT_REASONS: Final[dict[str, str]] = {
+    "too_large": "more bytes than the receiver's size limit (64 KiB by default)",
+    "malformed": "not msgpack, truncated, trailing bytes, non-UTF-8 text, a bin map key, a bad array payload",
+    "not_a_message": "the top level is not a map",
+    "schema_version": "schema_version missing, not an integer, or a major this avatar does not read",
+    "unknown_type": "type missing or not a known message class",
+    "unexpected_type": "a known message, but not the one its key carries",
+    "bad_array": "an array of the wrong shape or dtype (e.g. weights that are not (6, K), 1 <= K <= 500)",
+    "non_finite": "NaN or infinity in a number or an array",
+    "invalid": "anything else the model refuses: a missing field, a wrong type, out of range, a bad id",
+    "bad_key": "the key expression is malformed (e.g. a job id that is not a canonical UUID)",
+    "id_mismatch": "the message names another job (or site) than its key",
+    "bad_dmp": "a DMP that cannot be rebuilt or rolls out to NaN or infinite poses",
+    "bad_pose": "a pose, DMP start or goal, or roll-out outside the workspace",
+    "unsupported_task": "a valid task this avatar cannot deploy (tasks of several steps, for now)",
+}
+"""The machine-readable reasons a job is rejected (``JobStatus.reason`` and ``JobResult.reason`` when
+``state`` is ``rejected``), each with what it means. A newer minor may add codes: a reader treats a code it
+does not know as a rejection it cannot classify (the prose in ``error`` still says why)."""
+ReasonCode = Annotated[str, Field(pattern=r"^[a-z][a-z0-9_]{0,31}$")]
+"""A rejection reason: one of :data:`REJECT_REASONS` (a newer minor may add others)."""
 
 
 # ---------------------------------------------------------------------------------------------- arrays
@@ -131,13 +163,17 @@ def _array_validator(shape: tuple[int | None, ...]) -> Any:
     return validate
 
 
-def _array_json_schema(shape: tuple[int | None, ...]) -> dict[str, Any]:
+def _array_json_schema(
+    shape: tuple[int | None, ...], free: tuple[int, int] = (0, 2**32 - 1)
+) -> dict[str, Any]:
+    """The array as the nested lists of its numbers (docs/wire.md#arrays); a ``None`` length lies in
+    ``free``. ``x-mmt-ndarray`` says it travels as msgpack extension type 1."""
     schema: dict[str, Any] = {"type": "number"}
     for n in reversed(shape):
-        schema = {"type": "array", "items": schema}
-        if n is not None:
-            schema |= {"minItems": n, "maxItems": n}
-    return schema
+        low, high = free if n is None else (n, n)
+        schema = {"type": "array", "items": schema, "minItems": low, "maxItems": high}
+    want = ["K" if n is None else n for n in shape]
+    return schema | {"x-mmt-ndarray": {"shape": want, "dtype": "float64 (float32, int64, int32, uint8 read)"}}
 
 
 def _to_list(a: np.ndarray) -> list[Any]:
@@ -169,7 +205,7 @@ Weights = Annotated[
     PlainValidator(_array_validator(_WEIGHTS_SHAPE)),
     AfterValidator(_check_weights),
     PlainSerializer(_to_list, when_used="json"),
-    WithJsonSchema(_array_json_schema(_WEIGHTS_SHAPE)),
+    WithJsonSchema(_array_json_schema(_WEIGHTS_SHAPE, (1, MAX_BASIS))),
 ]
 """DMP weights ``(6, K)``, ``1 ≤ K ≤ MAX_BASIS``."""
 Text = Annotated[str, Field(max_length=MAX_TEXT)]
@@ -194,8 +230,16 @@ def _site(v: str) -> str:
         raise PydanticCustomError("site", "{msg}", {"msg": str(exc)}) from None
 
 
-JobId = Annotated[str, AfterValidator(_job_id)]
-Site = Annotated[str, AfterValidator(_site)]
+_UUID_PATTERN: Final = r"^[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}$"
+JobId = Annotated[
+    str,
+    AfterValidator(_job_id),
+    WithJsonSchema({"type": "string", "pattern": _UUID_PATTERN, "description": "a canonical UUID"}),
+]
+"""A job id: a canonical UUID string (lower-case, hyphenated), as ``common.keys.validate_job_id``."""
+Site = Annotated[
+    str, AfterValidator(_site), WithJsonSchema({"type": "string", "pattern": r"^[a-z][a-z0-9_\-]{0,31}$"})
+]
 
 
 # ---------------------------------------------------------------------------------------------- base
@@ -204,7 +248,12 @@ class WireModel(BaseModel):
     arrays by value."""
 
     model_config = ConfigDict(
-        frozen=True, strict=True, extra="forbid", allow_inf_nan=False, arbitrary_types_allowed=True
+        frozen=True,
+        strict=True,
+        extra="forbid",
+        allow_inf_nan=False,
+        arbitrary_types_allowed=True,
+        use_attribute_docstrings=True,  # the generated schemas carry each field's docstring
     )
 
     def __eq__(self, other: object) -> bool:
@@ -224,22 +273,42 @@ def _equal(a: Any, b: Any) -> bool:
 
 
 class WireMessage(WireModel):
-    """A top-level message: what the codec sends and receives."""
+    """A top-level message: what the codec sends and receives. ``schema_version`` is its major,
+    ``schema_minor`` its minor: a message built here is :data:`SCHEMA_VERSION`. :data:`SCHEMA_MINOR`; one
+    that states a major but no minor (read from the wire) is minor 0."""
 
     schema_version: Literal[1, 2] = SCHEMA_VERSION
+    schema_minor: Annotated[int, Field(ge=0, le=MAX_MINOR)] = 0
+
+    @model_validator(mode="before")
+    @classmethod
+    def _stamp_minor(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "schema_version" not in data and "schema_minor" not in data:
+            return {**data, "schema_minor": SCHEMA_MINOR}
+        return data
 
     def at_version(self, version: int) -> WireMessage:
-        """This message stamped with schema ``version`` (one of :data:`SUPPORTED_VERSIONS`), validated
-        again: ``ValueError`` when it carries what that version cannot (a task of steps in version 1)."""
+        """This message stamped with schema major ``version`` (one of :data:`SUPPORTED_VERSIONS`) and that
+        major's newest known minor, validated again: ``ValueError`` when it carries what that version
+        cannot (a task of steps in version 1)."""
         if version not in SUPPORTED_VERSIONS:
             raise ValueError(f"schema version {version!r} is not one of {SUPPORTED_VERSIONS}")
         fields = {name: getattr(self, name) for name in type(self).model_fields}
-        return type(self).model_validate({**fields, "schema_version": version})
+        minor = KNOWN_MINORS[version]
+        return type(self).model_validate({**fields, "schema_version": version, "schema_minor": minor})
 
 
 # ---------------------------------------------------------------------------------------------- parts
 class DmpSpec(WireModel):
-    """The DMP of a demonstration, field for field what ``common.dmp.Dmp.to_arrays()`` gives."""
+    """The DMP of a demonstration, field for field what ``common.dmp.Dmp.to_arrays()`` gives.
+
+    ``demo_amplitude`` is the demonstration's ``goal − start`` (what ``Dmp.fit`` sets): the goal filter of
+    both formulations starts from it and the scaled formulation scales by it, so a wrong one changes the
+    movement (zeros make the whole start-to-goal offset a step at t = 0). A message that leaves it out
+    gets ``goal − start`` of the same message, computed here (the receiver's side)."""
+
+    _computed: ClassVar[dict[str, str]] = {"demo_amplitude": "goal - start"}
+    """Fields that may be absent on the wire although the model has no default: computed on arrival."""
 
     weights: Weights
     start: Pose
@@ -252,7 +321,21 @@ class DmpSpec(WireModel):
     formulation: Literal["shape", "scaled"] = "shape"
     goal_alpha: Annotated[float, Field(ge=0.0, le=1000.0)] | None = None
     """Rate of the goal filter (``common.dmp``); absent: the default, three times α_s."""
-    demo_amplitude: Pose = Field(default_factory=lambda: np.zeros(N_DIMS))
+    demo_amplitude: Pose
+    """The demonstration's ``goal − start`` (class docstring); absent: this message's ``goal − start``."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _computed_amplitude(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "demo_amplitude" not in data:
+            try:
+                goal = np.asarray(data["goal"], dtype=np.float64)
+                start = np.asarray(data["start"], dtype=np.float64)
+                amplitude = goal - start if goal.shape == start.shape == _POSE_SHAPE else np.zeros(N_DIMS)
+            except Exception:  # start or goal is itself wrong: their own errors say so
+                amplitude = np.zeros(N_DIMS)
+            return {**data, "demo_amplitude": amplitude}
+        return data
 
     @model_validator(mode="after")
     def _check_steps(self) -> DmpSpec:
@@ -552,6 +635,9 @@ class JobStatus(WireMessage):
     """Fingers in contact in the best roll-out (or the deployment) so far."""
     error: Annotated[str, Field(max_length=MAX_TEXT)] | None = None
     """Why the job was rejected or failed (human-readable)."""
+    reason: ReasonCode | None = None
+    """Why the job was rejected, machine-readable (2.1): one of :data:`REJECT_REASONS`; ``None`` unless
+    ``state`` is ``rejected``."""
     attempt: Seq = 0
     """Deployments planned so far (the attempt now planning or deployed is this one, counting from 1)."""
     story: Annotated[str, Field(max_length=MAX_TEXT)] | None = None
@@ -560,8 +646,9 @@ class JobStatus(WireMessage):
 
 
 class JobResult(WireMessage):
-    """The final outcome of a job, re-sent until a ResultAck arrives. ``dmp`` is the DMP that was
-    deployed when learning changed it (weights and possibly goal), else ``None``."""
+    """The final outcome of a job, re-sent until a ResultAck arrives. ``dmp`` is the DMP the last
+    deployment executed (after learning: its weights and goal, retargeted to the object the avatar
+    perceived), ``None`` when nothing was deployed."""
 
     type: Literal["JobResult"] = "JobResult"
     job_id: JobId
@@ -575,6 +662,8 @@ class JobResult(WireMessage):
     best_cost: float | None = None
     error: Annotated[str, Field(max_length=MAX_TEXT)] | None = None
     dmp: DmpSpec | None = None
+    reason: ReasonCode | None = None
+    """As :attr:`JobStatus.reason` (2.1)."""
 
 
 class WorldState(WireMessage):
@@ -589,9 +678,11 @@ class WorldState(WireMessage):
 
 
 class Heartbeat(WireMessage):
-    """Liveness both ways. ``expected_delay`` is the sender's expected one-way delay (seconds), from
-    which the receiver times its own liveness threshold; ``last_seen`` is the last heartbeat ``seq`` it
-    received from the other side; ``status_seqs`` the highest JobStatus seq it holds per active job."""
+    """Liveness both ways. ``expected_delay`` is the sender's expected one-way delay (seconds), which also
+    sets how often it beats (``common.custody.heartbeat_interval``): the receiver times its liveness
+    threshold from the larger of its own and this one (``common.station.Station``); ``last_seen`` is the
+    last heartbeat ``seq`` it received from the other side; ``status_seqs`` the highest JobStatus seq it
+    holds per active job."""
 
     type: Literal["Heartbeat"] = "Heartbeat"
     sender: Site

@@ -290,6 +290,19 @@ class Station:
         )
 
     def _on_heartbeat(self, beat: Heartbeat) -> None:
+        """The peer is alive; its stated delay (which sets how often it beats) times our threshold for
+        calling it unreachable, when it is longer than ours."""
         with self._lock:
             self.counters["heartbeats_received"] += 1
             self.peer.heard(self.clock(), beat.seq, beat.sent_at)
+            delay = max(self._expected_delay, beat.expected_delay)
+            if delay != self.peer.expected_delay:
+                log.info(
+                    "%s: the peer %s states a one-way delay of %.3f s (ours %.3f s): liveness uses %.3f s",
+                    self.name,
+                    beat.sender,
+                    beat.expected_delay,
+                    self._expected_delay,
+                    delay,
+                )
+                self.peer.expected_delay = delay

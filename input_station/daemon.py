@@ -234,6 +234,7 @@ class InputDaemon(Station):
 
     def _on_status(self, status: JobStatus) -> None:
         if self.store.get(status.job_id) is None:
+            log.debug("ignored a JobStatus for job %s, which this station did not send", status.job_id)
             return
         # A status implies custody: the ack may have been lost.
         if self.store.mark_acked(status.job_id):
@@ -245,6 +246,7 @@ class InputDaemon(Station):
 
     def _on_result(self, result: JobResult) -> None:
         if self.store.get(result.job_id) is None:
+            log.info("ignored a JobResult for job %s, which this station did not send", result.job_id)
             return
         if self.store.mark_acked(result.job_id):
             with self._lock:
