@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
+import pytest
+
 from common import codec, keys
-from common.messages import Heartbeat, JobStatus
+from common.messages import Heartbeat, JobResult, JobStatus
 from common.transport import Received
 from input_station.config import InputConfig
 from input_station.daemon import InputDaemon
@@ -72,5 +75,51 @@ def test_the_daemon_counts_stale_statuses_and_keeps_the_newest(tmp_path: Path) -
         job = daemon.store.get(job_id)
         assert job is not None and job.status_seq == 4 and job.state == "learning"
         assert daemon.counters["statuses"] == 1 and daemon.counters["stale_statuses"] == 2
+    finally:
+        daemon.store.close()
+
+
+def test_a_peer_that_states_a_longer_delay_is_given_that_much_longer_before_it_counts_as_gone(
+    tmp_path: Path,
+) -> None:
+    """``Heartbeat.expected_delay`` sets how often the peer beats: a station whose own configured delay is
+    short times the peer's liveness from the peer's longer one (and never below its own)."""
+    from common.custody import liveness_timeout
+
+    daemon = InputDaemon(InputConfig(store=tmp_path / "input.sqlite", expected_delay=0.05))
+    try:
+        assert daemon.peer.timeout == liveness_timeout(0.05)
+        beat = Heartbeat(sender="avatar", seq=1, expected_delay=40.0)
+        daemon._handle(_sample(keys.heartbeat_down("avatar"), beat))
+        assert daemon.peer.timeout == liveness_timeout(40.0)
+        assert daemon.peer.reachable(
+            daemon.clock() + liveness_timeout(0.05) + 1.0
+        )  # a 40 s peer beats every 20 s
+        daemon._handle(
+            _sample(keys.heartbeat_down("avatar"), Heartbeat(sender="avatar", seq=2, expected_delay=0.0))
+        )
+        assert daemon.peer.timeout == liveness_timeout(0.05)
+    finally:
+        daemon.store.close()
+
+
+def test_what_the_station_drops_is_logged_with_its_reason(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    daemon = InputDaemon(InputConfig(store=tmp_path / "input.sqlite"))
+    try:
+        stranger = keys.new_job_id()
+        with caplog.at_level(logging.DEBUG, logger="input_station.daemon"):
+            daemon._handle(Received(keys.job_ack(stranger), b"\x92\x01\x02", 3))  # an ack that is a list
+            daemon._handle(Received(f"mmt/down/acks/{stranger.upper()}", b"", 0))  # a non-canonical id
+            daemon._handle(Received(keys.heartbeat_down("avatar"), b"\xc1", 1))  # a malformed heartbeat
+            daemon._handle(
+                _sample(keys.job_result(stranger), JobResult(job_id=stranger, seq=1, state="failed"))
+            )
+        text = caplog.text
+        assert text.count("bad downlink sample") == 3, text
+        assert "not_a_message" in text and "bad_key" in text and "malformed" in text
+        assert f"ignored a JobResult for job {stranger}" in text
+        assert daemon.counters["bad_downlink"] == 3
     finally:
         daemon.store.close()

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from common import codec, keys
-from common.messages import DmpSpec, JobRequest, JobStatus
+from common.messages import DmpSpec, JobRequest, JobResult, JobStatus
 from common.scripted_operator import scripted_demo
 from common.transport import Transport
 from common.zenoh_config import ZenohSettings, wait_matching
@@ -90,26 +90,33 @@ def test_malformed_uplink_messages_are_rejected_with_a_reason_and_the_next_job_s
     assert lan_stack.layout is not None
     probe = Transport(ZenohSettings(mode="client", connect=[lan_stack.layout.input_endpoint]))
     try:
-        probe.subscribe(keys.JOB_STATUSES)
+        probe.subscribe(keys.JOBS_DOWN)
         bad = _bad_payloads()
         for _reason, (job_id, payload) in bad.items():
             pub = probe.publisher(keys.job_request(job_id))
             assert wait_matching(pub, 10.0), "the relay's uplink subscriber is not visible"
             pub.put(payload)
         rejected: dict[str, str] = {}
+        codes: dict[str, str | None] = {}
+        result_codes: dict[str, str | None] = {}
         deadline = time.monotonic() + 120  # a few seconds alone; a loaded machine stalls the daemons
         ids = {job_id: reason for reason, (job_id, _) in bad.items()}
-        while len(rejected) < len(bad) and time.monotonic() < deadline:
+        while (len(rejected) < len(bad) or len(result_codes) < len(bad)) and time.monotonic() < deadline:
             try:
                 item = probe.inbox.get(timeout=max(deadline - time.monotonic(), 0.1))
             except queue.Empty:
                 break
             if item is None:
                 break
-            status = codec.decode(item.payload, expect=JobStatus)
-            if status.job_id in ids and status.state == "rejected":
-                rejected[status.job_id] = status.error or ""
+            got = codec.decode(item.payload, expect=(JobStatus, JobResult))
+            if got.job_id in ids and got.state == "rejected":
+                if isinstance(got, JobResult):
+                    result_codes[got.job_id] = got.reason
+                else:
+                    rejected[got.job_id] = got.error or ""
+                    codes[got.job_id] = got.reason
         assert set(rejected) == set(ids), "every bad message is reported on the downlink"
+        assert codes == ids and result_codes == ids, "... with its machine-readable reason, status and result"
         for job_id, reason in ids.items():
             assert rejected[job_id].startswith(reason), (reason, rejected[job_id])
             view = lan_stack.avatar_job(job_id)

@@ -1,0 +1,106 @@
+"""What the avatar puts on the downlink (docs/wire.md): a result carries the DMP its last deployment
+executed, a rejection its machine-readable reason in the status and the result, and what the avatar drops
+from the uplink is logged with its reason. An avatar daemon that is not started (no link), with its real
+pipeline and robot driver child; samples go through its intake as they would from Zenoh."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator
+
+import msgpack
+import numpy as np
+import pytest
+
+from avatar_station.config import AvatarConfig
+from avatar_station.daemon import AvatarDaemon
+from common import codec, keys
+from common.dmp import Dmp
+from common.messages import REJECT_REASONS, DmpSpec, JobCancel, JobRequest, ResultAck
+from common.operator import scripted_demo
+from common.transport import Received
+from input_station.demos import encode_job
+
+
+@pytest.fixture(scope="module")
+def avatar(tmp_path_factory: pytest.TempPathFactory) -> Iterator[AvatarDaemon]:
+    folder = tmp_path_factory.mktemp("avatar")
+    config = AvatarConfig.model_validate({"store": folder / "avatar.sqlite", "farm": {"workers": 0}})
+    daemon = AvatarDaemon(config)  # not started: no link, no HTTP server, no threads ...
+    daemon.pipeline = daemon.new_pipeline().start()
+    daemon._open_robot()  # ... but its robot driver child, which executes the job
+    try:
+        yield daemon
+    finally:
+        daemon.pipeline.close()
+        daemon.robot.close()
+        if daemon.robot_child is not None:
+            daemon.robot_child.stop()
+        daemon.store.close()
+        daemon.store_lock.release()
+
+
+def _feed(daemon: AvatarDaemon, key: str, payload: bytes) -> None:
+    daemon._handle(Received(key, payload, len(payload)))
+
+
+def test_a_result_carries_the_dmp_its_last_deployment_executed(avatar: AvatarDaemon) -> None:
+    request = encode_job(scripted_demo("box"), "box", [0.0, 0.0, 0.035, 0.0, 0.0, 0.0])
+    _feed(avatar, keys.job_request(request.job_id), codec.encode(request))
+    assert avatar.pipeline is not None
+    avatar.pipeline.run(request.job_id)
+    rec = avatar.store.get(request.job_id)
+    assert rec is not None and rec.state.final and rec.summary.attempts
+    last = [a.attempt for a in rec.summary.attempts if a.deployment is not None][-1]
+    policy = Dmp.from_arrays(avatar.store.artifact(request.job_id, f"policy-{last}"))  # type: ignore[arg-type]
+    result = avatar._result(rec)
+    assert result.dmp is not None and result.dmp == DmpSpec.from_dmp(policy)
+    assert result.dmp.n_basis == request.dmp.n_basis
+    # ... and it crosses the wire whole
+    back = codec.decode(codec.encode(result))
+    assert back == result and back.reason is None
+
+
+def test_a_rejection_says_its_reason_code_in_the_status_and_the_result(avatar: AvatarDaemon) -> None:
+    request = encode_job(scripted_demo("box"), "box", [0.0, 0.0, 0.035, 0.0, 0.0, 0.0])
+    tree = msgpack.unpackb(codec.encode(request), raw=False, ext_hook=lambda c, p: msgpack.ExtType(c, p))
+    tree["object_pose"] = [5.0, 0.0, 0.035, 0.0, 0.0, 0.0]  # 5 m off the table
+    _feed(avatar, keys.job_request(request.job_id), msgpack.packb(tree))
+    rec = avatar.store.get(request.job_id)
+    assert rec is not None and rec.state == "rejected" and rec.summary.reason == "bad_pose"
+    status_seq = rec.seq
+    result = avatar._result(rec)
+    assert result.reason == "bad_pose" and result.reason in REJECT_REASONS and result.dmp is None
+    assert result.error is not None and result.error.startswith("bad_pose: object_pose")
+    assert status_seq >= 1
+    # a corrected re-send under the same id stays rejected (the id is sticky)
+    _feed(avatar, keys.job_request(request.job_id), codec.encode(request))
+    again = avatar.store.get(request.job_id)
+    assert again is not None and again.state == "rejected"
+
+
+def test_what_the_avatar_drops_from_the_uplink_is_logged_with_its_reason(
+    avatar: AvatarDaemon, caplog: pytest.LogCaptureFixture
+) -> None:
+    stranger = keys.new_job_id()
+    with caplog.at_level(logging.INFO, logger="avatar_station.daemon"):
+        _feed(avatar, keys.job_cancel(stranger), b"\xc1")
+        _feed(avatar, keys.result_ack(stranger), msgpack.packb([1, 2]))
+        _feed(avatar, keys.heartbeat_up("input"), msgpack.packb({"schema_version": 2, "type": "Heartbeat"}))
+        _feed(avatar, f"mmt/up/jobs/{stranger.upper()}", codec.encode(_any_request()))
+        _feed(avatar, keys.job_cancel(stranger), codec.encode(JobCancel(job_id=stranger)))
+        _feed(avatar, keys.result_ack(stranger), codec.encode(ResultAck(job_id=stranger)))
+    text = caplog.text
+    assert text.count("refused an uplink sample") == 4, text
+    for reason in ("malformed", "not_a_message", "invalid", "bad_key"):
+        assert f": {reason}: " in text, reason
+    assert "canonical UUID" in text
+    assert (
+        f"ignored a JobCancel for job {stranger}" in text
+        and f"ignored a ResultAck for job {stranger}" in text
+    )
+    assert avatar.store.get(stranger) is None
+
+
+def _any_request() -> JobRequest:
+    return encode_job(scripted_demo("box"), "box", np.array([0.0, 0.0, 0.035, 0.0, 0.0, 0.0]))
