@@ -301,8 +301,10 @@ class AvatarDaemon(Station):
         if rej.job_id is None:
             return
         existing = self.store.get(rej.job_id)
-        if existing is not None:
-            return  # a good job with this id exists: a bad copy changes nothing
+        if existing is not None:  # the id is known (sticky): a bad copy changes nothing, but is answered
+            self._publish(keys.job_ack(existing.job_id), JobAck(job_id=existing.job_id, duplicate=True))
+            self.publish_job(existing)  # as any re-send is: its ack may have been lost
+            return
         error = f"{rej.reason}: {rej.message}"
         rec, _ = self.store.add_job(
             rej.job_id,
