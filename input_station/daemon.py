@@ -263,6 +263,7 @@ class InputDaemon(Station):
                 "best_cost": result.best_cost,
                 "fingers": result.fingers,
                 "error": result.error,
+                "reason": result.reason,
             },
         )
         with self._lock:
