@@ -1,11 +1,13 @@
 """What the avatar puts on the downlink (docs/wire.md): a result carries the DMP its last deployment
 executed, a rejection its machine-readable reason in the status and the result, and what the avatar drops
 from the uplink is logged with its reason. An avatar daemon that is not started (no link), with its real
-pipeline and robot driver child; samples go through its intake as they would from Zenoh."""
+pipeline and robot driver child, publishing on a real Zenoh session that a probe session hears; samples go
+through its intake as they would from Zenoh."""
 
 from __future__ import annotations
 
 import logging
+import queue
 from collections.abc import Iterator
 
 import msgpack
@@ -16,9 +18,20 @@ from avatar_station.config import AvatarConfig
 from avatar_station.daemon import AvatarDaemon
 from common import codec, keys
 from common.dmp import Dmp
-from common.messages import REJECT_REASONS, DmpSpec, JobCancel, JobRequest, ResultAck
+from common.messages import (
+    REJECT_REASONS,
+    DmpSpec,
+    JobAck,
+    JobCancel,
+    JobRequest,
+    JobResult,
+    JobStatus,
+    ResultAck,
+    WireMessage,
+)
 from common.operator import scripted_demo
-from common.transport import Received
+from common.transport import Received, Transport
+from common.zenoh_config import ZenohSettings, free_loopback_endpoint, wait_matching
 from input_station.demos import encode_job
 
 
@@ -26,18 +39,52 @@ from input_station.demos import encode_job
 def avatar(tmp_path_factory: pytest.TempPathFactory) -> Iterator[AvatarDaemon]:
     folder = tmp_path_factory.mktemp("avatar")
     config = AvatarConfig.model_validate({"store": folder / "avatar.sqlite", "farm": {"workers": 0}})
-    daemon = AvatarDaemon(config)  # not started: no link, no HTTP server, no threads ...
+    daemon = AvatarDaemon(config)  # not started: no intake thread, no HTTP server, no timers ...
     daemon.pipeline = daemon.new_pipeline().start()
     daemon._open_robot()  # ... but its robot driver child, which executes the job
+    endpoint = free_loopback_endpoint()
+    daemon.transport = Transport(ZenohSettings(listen=[endpoint]))  # ... and a session it publishes on
     try:
         yield daemon
     finally:
+        daemon.transport.close()
         daemon.pipeline.close()
         daemon.robot.close()
         if daemon.robot_child is not None:
             daemon.robot_child.stop()
         daemon.store.close()
         daemon.store_lock.release()
+
+
+@pytest.fixture()
+def downlink(avatar: AvatarDaemon) -> Iterator[Transport]:
+    """A session that hears everything the avatar publishes."""
+    assert avatar.transport is not None
+    endpoint = avatar.transport.settings.listen[0]
+    probe = Transport(ZenohSettings(mode="client", connect=[endpoint]))
+    probe.subscribe(keys.DOWN_ALL)
+    pub = avatar.transport.publisher(keys.job_ack(keys.new_job_id()))
+    assert wait_matching(pub, 10.0), "the probe's subscription is not visible to the avatar's session"
+    try:
+        yield probe
+    finally:
+        probe.close()
+
+
+def _heard(probe: Transport, job_id: str, wait: float = 5.0) -> list[WireMessage]:
+    """What the probe heard about ``job_id`` within ``wait`` seconds of silence."""
+    out: list[WireMessage] = []
+    while True:
+        try:
+            item = probe.inbox.get(timeout=wait)
+        except queue.Empty:
+            return out
+        if item is None:
+            return out
+        message = codec.decode(item.payload)
+        if getattr(message, "job_id", None) == job_id:
+            out.append(message)
+            wait = 1.0
 
 
 def _feed(daemon: AvatarDaemon, key: str, payload: bytes) -> None:
@@ -61,22 +108,36 @@ def test_a_result_carries_the_dmp_its_last_deployment_executed(avatar: AvatarDae
     assert back == result and back.reason is None
 
 
-def test_a_rejection_says_its_reason_code_in_the_status_and_the_result(avatar: AvatarDaemon) -> None:
+def test_a_rejection_says_its_reason_code_in_the_status_and_the_result(
+    avatar: AvatarDaemon, downlink: Transport
+) -> None:
     request = encode_job(scripted_demo("box"), "box", [0.0, 0.0, 0.035, 0.0, 0.0, 0.0])
     tree = msgpack.unpackb(codec.encode(request), raw=False, ext_hook=lambda c, p: msgpack.ExtType(c, p))
     tree["object_pose"] = [5.0, 0.0, 0.035, 0.0, 0.0, 0.0]  # 5 m off the table
-    _feed(avatar, keys.job_request(request.job_id), msgpack.packb(tree))
+    bad = msgpack.packb(tree)
+    _feed(avatar, keys.job_request(request.job_id), bad)
     rec = avatar.store.get(request.job_id)
     assert rec is not None and rec.state == "rejected" and rec.summary.reason == "bad_pose"
-    status_seq = rec.seq
-    result = avatar._result(rec)
-    assert result.reason == "bad_pose" and result.reason in REJECT_REASONS and result.dmp is None
-    assert result.error is not None and result.error.startswith("bad_pose: object_pose")
-    assert status_seq >= 1
-    # a corrected re-send under the same id stays rejected (the id is sticky)
+    heard = _heard(downlink, request.job_id)
+    acks = [m for m in heard if isinstance(m, JobAck)]
+    status = [m for m in heard if isinstance(m, JobStatus)]
+    result = [m for m in heard if isinstance(m, JobResult)]
+    assert len(acks) == 1 and not acks[0].duplicate, heard
+    assert [s.reason for s in status] == ["bad_pose"] and status[0].state == "rejected"
+    assert status[0].error is not None and status[0].error.startswith("bad_pose: object_pose")
+    assert [r.reason for r in result] == ["bad_pose"] and result[0].dmp is None
+    assert result[0].reason in REJECT_REASONS
+    # The same bad copy again (its ack was lost, say): answered as a duplicate, still rejected.
+    _feed(avatar, keys.job_request(request.job_id), bad)
+    again = _heard(downlink, request.job_id)
+    assert any(isinstance(m, JobAck) and m.duplicate for m in again), again
+    assert any(isinstance(m, JobStatus) and m.state == "rejected" and m.reason == "bad_pose" for m in again)
+    # A corrected re-send under the same id stays rejected (the id is sticky).
     _feed(avatar, keys.job_request(request.job_id), codec.encode(request))
-    again = avatar.store.get(request.job_id)
-    assert again is not None and again.state == "rejected"
+    sticky = _heard(downlink, request.job_id)
+    assert any(isinstance(m, JobAck) and m.duplicate for m in sticky), sticky
+    stored = avatar.store.get(request.job_id)
+    assert stored is not None and stored.state == "rejected"
 
 
 def test_what_the_avatar_drops_from_the_uplink_is_logged_with_its_reason(
