@@ -140,6 +140,28 @@ def test_a_rejection_says_its_reason_code_in_the_status_and_the_result(
     assert stored is not None and stored.state == "rejected"
 
 
+def test_a_job_from_a_newer_minor_is_taken_and_its_unknown_fields_ignored(
+    avatar: AvatarDaemon, downlink: Transport
+) -> None:
+    """A pretend 2.9 station's request, with a field this avatar does not know: taken into custody (a
+    first, not a duplicate, JobAck), the field dropped; then the job is cancelled over the link."""
+    request = _any_request()
+    tree = msgpack.unpackb(codec.encode(request), raw=False, ext_hook=lambda c, p: msgpack.ExtType(c, p))
+    tree |= {"schema_minor": 9, "priority": "urgent"}
+    _feed(avatar, keys.job_request(request.job_id), msgpack.packb(tree))
+    heard = _heard(downlink, request.job_id)
+    assert any(isinstance(m, JobAck) and not m.duplicate for m in heard), heard
+    rec = avatar.store.get(request.job_id)
+    assert rec is not None and rec.state == "received"
+    _feed(
+        avatar, keys.job_cancel(request.job_id), codec.encode(JobCancel(job_id=request.job_id, reason="test"))
+    )
+    rec = avatar.store.get(request.job_id)
+    assert rec is not None and rec.state == "cancelled"
+    final = _heard(downlink, request.job_id)
+    assert any(isinstance(m, JobResult) and m.state == "cancelled" and m.reason is None for m in final), final
+
+
 def test_what_the_avatar_drops_from_the_uplink_is_logged_with_its_reason(
     avatar: AvatarDaemon, caplog: pytest.LogCaptureFixture
 ) -> None:

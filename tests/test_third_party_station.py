@@ -13,6 +13,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import pytest
+
 from input_station.scenario import Daemons, RunOptions, http_json, make_layout, wait_until, write_configs
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "third_party_station.py"
@@ -46,6 +48,7 @@ def _events(text: str) -> list[dict[str, Any]]:
     return [json.loads(line) for line in text.splitlines() if line.startswith("{")]
 
 
+@pytest.mark.timeout(400)
 def test_a_third_party_station_survives_a_lost_first_copy_and_acknowledges_its_result(tmp_path: Path) -> None:
     scenario = tmp_path / "drop-first.toml"
     scenario.write_text(SCENARIO)
@@ -72,11 +75,11 @@ def test_a_third_party_station_survives_a_lost_first_copy_and_acknowledges_its_r
                     "--delay",
                     str(DELAY),
                 ),
-                *("--max-updates", "2", "--timeout", "400", "--linger", "3"),
+                *("--max-updates", "2", "--timeout", "200", "--linger", "3"),
             ],
             capture_output=True,
             text=True,
-            timeout=500,
+            timeout=260,
             cwd=tmp_path,
         )
         (tmp_path / "station.out").write_text(station.stdout)  # the station's story, kept with the logs
