@@ -29,10 +29,10 @@ from common.messages import (
     ResultAck,
     WireMessage,
 )
-from common.operator import scripted_demo
+from common.scripted_operator import scripted_demo
 from common.transport import Received, Transport
 from common.zenoh_config import ZenohSettings, free_loopback_endpoint, wait_matching
-from input_station.demos import encode_job
+from input_station.demo_files import encode_job
 
 
 @pytest.fixture(scope="module")

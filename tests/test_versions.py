@@ -14,8 +14,8 @@ import pytest
 
 from common import codec, keys
 from common import messages as m
-from common.operator import scripted_task_demo
-from input_station.demos import encode_job
+from common.scripted_operator import scripted_task_demo
+from input_station.demo_files import encode_job
 from input_station.steps import encode_task
 
 
