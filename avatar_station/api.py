@@ -71,6 +71,8 @@ def _view(rec: JobRecord, positions: dict[str, int]) -> JobView:
         updated_at=rec.updated_at,
         result_acknowledged=rec.result_acked,
         summary=rec.summary,
+        step=rec.summary.step,
+        steps=rec.summary.steps,
         unreadable=sorted(rec.summary.unreadable),
     )
 

@@ -37,6 +37,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from avatar_station.api import create_app
 from avatar_station.config import AvatarConfig, RobotDriverConfig
@@ -55,6 +56,7 @@ from avatar_station.robot_client import (
     write_driver_config,
 )
 from avatar_station.store import JobRecord, JobStore
+from avatar_station.task_deploy import task_fields
 from common import keys
 from common.custody import Outbox
 from common.dmp import Dmp
@@ -281,6 +283,7 @@ class AvatarDaemon(Station):
             created_at=req.created_at,
             request_bytes=item.size,
             timings=Timings(received_at=self.clock()),
+            **task_fields(req),
         )
         rec, created = self.store.add_job(parsed.job_id, item.payload, summary)
         with self._lock:
@@ -360,6 +363,7 @@ class AvatarDaemon(Station):
                 reason=s.reason if rec.state is JobState.REJECTED else None,
                 attempt=len(s.attempts),
                 story=_clip(attempt_story(s)),
+                **_step_fields(s),
             ),
         )
         if rec.state.final:
@@ -510,3 +514,17 @@ def _clip(text: object) -> str | None:
         return None
     s = str(text)
     return s if len(s) <= 1900 else s[:1897] + "..."
+
+
+def _step_fields(s: JobSummary) -> dict[str, Any]:
+    """The JobStatus fields of the step a task of several steps is on (none for a single grasp)."""
+    if s.step is None or not s.steps or not 1 <= s.step <= len(s.steps):
+        return {}
+    now = s.steps[s.step - 1]
+    return {
+        "step": s.step,
+        "steps": len(s.steps),
+        "step_kind": now.kind,
+        "step_object": now.object,
+        "step_status": now.status,
+    }

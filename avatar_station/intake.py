@@ -10,9 +10,8 @@ Anything else is *rejected*: recorded with a reason code and a message (the job 
 job when the key carries a usable id, otherwise a row in ``rejections``), and the reason goes back on the
 downlink. A rejection never raises out of here.
 
-A valid task of several steps (``place``, ``tower``) is refused with ``unsupported_task`` for now: the
-avatar plans such tasks offline (``avatar_station.task_plan``), but its pipeline deploys single grasps
-only, and running just the first grasp of a tower would be a silent half of the job.
+A valid task of several steps (``place``, ``tower``) is accepted like a single grasp; the pipeline runs
+it step by step (``avatar_station.task_deploy``).
 """
 
 from __future__ import annotations
@@ -73,11 +72,4 @@ def parse_job_request(key: str, payload: bytes, *, max_size: int) -> Accepted | 
             return Rejected(job_id, "bad_pose", str(exc))
         dmp = rebuilt if dmp is None else dmp
     assert dmp is not None
-    if request.then:
-        return Rejected(
-            job_id,
-            "unsupported_task",
-            f"a {request.task_kind} task of {1 + len(request.then)} steps is valid, but this avatar's "
-            "pipeline runs single grasps only (tasks of several steps are planned offline, not yet deployed)",
-        )
     return Accepted(job_id, request, dmp)

@@ -21,6 +21,10 @@ deploy, re-plan.
    A grasp out of the arm's reach is not learned: the job fails at once as ``out of reach``, with the
    IK residual (:mod:`avatar_station.reach`).
 4. **Guard** (:meth:`~Pipeline._guard`): the trajectory to deploy must pass the safety envelope.
+A task of several steps (``place``, ``tower``) takes its own path beside this one (:meth:`Pipeline._run_task`,
+:mod:`avatar_station.task_deploy`): perceive every body, plan the task, deploy step by step, look again
+between steps, re-plan a failed step from the evidence of its attempt.
+
 5. **Deploy** (``deploying``, :meth:`~Pipeline._deploy`) on the robot, which returns the outcome and the
    sensor record of the execution. A failed deployment is not the end (:meth:`~Pipeline._replan`): the
    robot looks again and the belief is renewed as ``pipeline.replan_mode`` says (``belief``: the record
@@ -71,6 +75,7 @@ from avatar_station.robot import RobotInterface
 from avatar_station.robot_client import RobotError
 from avatar_station.safety import SafetyReport, check_deployment
 from avatar_station.store import JobRecord, JobStore
+from avatar_station.task_deploy import TaskRun
 from common import codec
 from common.dmp import Dmp
 from common.messages import JobRequest
@@ -254,9 +259,13 @@ class Pipeline:
         return rec.summary.timings.model_copy(update=marks)
 
     def _run(self, rec: JobRecord) -> None:
-        """Run one job to its end (module docstring). Every step stores what it did before the next one
-        starts, so a job interrupted anywhere resumes from the store."""
+        """Run one job to its end: a task of several steps on its own path (:meth:`_run_task`), a single
+        grasp here (module docstring). Every step stores what it did before the next one starts, so a
+        job interrupted anywhere resumes from the store."""
         job = self._load(rec.job_id)
+        if job.request.then:
+            self._run_task(rec, job)
+            return
         rec = self._perceive(rec, job)
         rec = self._first_check(rec, job)
         setup = self._grasp_setup(rec, job)
@@ -316,6 +325,10 @@ class Pipeline:
             attempts.append(attempt)
         error = f"the grasp failed on the robot in all {max_attempts} attempt(s)"
         self._finish(job, JobState.FAILED, attempts, self._timings(rec), error=error)
+
+    def _run_task(self, rec: JobRecord, job: _Job) -> None:
+        """A task of several steps, step by step on the robot (:mod:`avatar_station.task_deploy`)."""
+        TaskRun(self, job, rec).run()
 
     # ------------------------------------------------------------------ the steps of a job
     def _load(self, job_id: str) -> _Job:

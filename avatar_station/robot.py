@@ -20,6 +20,14 @@ robot and its world here (docs/architecture.md#what-knows-the-truth):
   record; an execution that did not grasp leaves the object where it pushed it (upright: the pose is
   x, y and yaw) until the job ends, as a real table would.
 
+A job of several steps (docs/architecture.md#tasks-of-several-steps) begins a **task world** instead
+(:meth:`SimulatedRobot.begin_task`): every body the task names at rest, its first support (the pad, or
+the tower's base cube) moved by ``shift``/``shift_yaw``, held as one full physics state
+(:class:`common.sequence.TaskWorld`) that every step (:meth:`SimulatedRobot.execute_step`) continues from:
+the carried object stays in the hand, a placed cube stays where it was put, and the hand starts each step
+where the last one left it. Perception sees those bodies where the task world has them, with the same
+fixed error.
+
 Being a simulation it can also say what would have happened (:meth:`SimulatedRobot.dry_run`) and what
 the true pose is (:meth:`SimulatedRobot.true_pose`); neither is part of the interface, and the avatar's
 pipeline uses neither (docs/architecture.md#what-knows-the-truth: only the robot knows where the object truly
@@ -39,7 +47,8 @@ from numpy.typing import ArrayLike, NDArray
 from avatar_station.config import WorldSettings
 from avatar_station.evidence import SensorRecord
 from common import frames
-from common.scene import DEFAULT_HAND_POSE, OBJECTS, resolve_object
+from common.scene import DEFAULT_HAND_POSE, OBJECTS, PADS, body_spec, resolve_object
+from common.sequence import Step, StepTiming, TaskWorld
 from common.sim import GraspResult, GraspSimulator, GraspTiming
 
 Array = NDArray[np.float64]
@@ -100,6 +109,34 @@ class Deployment:
         )
 
 
+@dataclass(frozen=True)
+class StepCommand:
+    """One step of a task for the robot to execute: its ``kind`` (``grasp`` or ``place``), the object the
+    hand closes on or carries, the support it is put on (a place), the trajectory ``(N, 6)`` at ``dt``, what
+    follows it (``timing``) and, for a place, how long to wait before judging it (``dwell``)."""
+
+    kind: str
+    obj: str
+    support: str | None
+    trajectory: Array
+    dt: float
+    timing: StepTiming
+    dwell: float
+
+    def step(self) -> Step:
+        return Step(self.kind, self.obj, self.timing, self.support, dwell=self.dwell)  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class StepDeployment:
+    """What the robot did with one step: whether it succeeded as the robot judges it (``docs/algorithms.md``,
+    "Several steps"), the quantities it measured, and where the hand is now (the next step starts there)."""
+
+    success: bool
+    metrics: dict[str, float]
+    hand: Array
+
+
 class RobotInterface(Protocol):
     """The remote robot as the pipeline sees it."""
 
@@ -132,6 +169,18 @@ class RobotInterface(Protocol):
     def close(self) -> None: ...
 
 
+class TaskRobot(Protocol):
+    """A robot that executes tasks of several steps, its world persisting between them."""
+
+    def begin_task(self, bodies: list[str], support: str) -> None:
+        """A task on ``bodies`` begins (a simulated world moves ``support`` here)."""
+        ...
+
+    def execute_step(self, command: StepCommand) -> StepDeployment:
+        """Run one checked step from where the world and the hand are now."""
+        ...
+
+
 class SimulatedRobot:
     """The simulated remote world (see the module docstring). Thread-safe."""
 
@@ -145,10 +194,14 @@ class SimulatedRobot:
         self._error = settings.perception_error * np.array([math.cos(angle), math.sin(angle)])
         self._noise_rng = np.random.default_rng([settings.perception_seed, 1])
         self._sims: dict[str, GraspSimulator] = {}
+        self._task: _TaskState | None = None
+        self._task_worlds: dict[tuple[str, ...], TaskWorld] = {}
 
     # ------------------------------------------------------------------ the world
     def hand_pose(self) -> Array:
-        return DEFAULT_HAND_POSE.copy()
+        with self._lock:
+            task = self._task
+            return DEFAULT_HAND_POSE.copy() if task is None else task.hand.copy()
 
     def begin_job(self, target: str, demo_pose: ArrayLike) -> None:
         """Every object at rest, then ``target`` moved from its resting pose by ``shift``/``shift_yaw``.
@@ -158,16 +211,73 @@ class SimulatedRobot:
         pose[:2] += np.asarray(self.settings.shift, dtype=float)
         pose[5] += self.settings.shift_yaw
         with self._lock:
+            self._task = None
             self._true = {n: p.copy() for n, p in self._rest.items()}
             self._true[name] = pose
 
-    def end_job(self) -> None:
-        """Every object back to its resting pose."""
+    def begin_task(self, bodies: list[str], support: str) -> None:
+        """A task world (module docstring): ``bodies`` (objects and pads) at rest, ``support`` (one of
+        them) moved from rest by ``shift``/``shift_yaw``, the hand where demonstrations start."""
+        if self.settings.scene != "floating":
+            raise ValueError(
+                f"tasks of several steps run in the floating scene only, not {self.settings.scene!r}"
+            )
+        names = tuple(dict.fromkeys(bodies))
+        for n in names:
+            body_spec(n)
+        if support not in names:
+            raise ValueError(f"the task's support {support!r} is not one of its bodies {names}")
+        objects = tuple(n for n in names if n in OBJECTS)
+        pads = tuple(n for n in names if n in PADS)
+        poses = {n: body_spec(n).default_pose.copy() for n in names}
+        poses[support][:2] += np.asarray(self.settings.shift, dtype=float)
+        poses[support][5] += self.settings.shift_yaw
         with self._lock:
+            key = (*objects, "|", *pads)
+            world = self._task_worlds.get(key)
+            if world is None:
+                world = self._task_worlds[key] = TaskWorld(objects, pads)
+            state = world.initial_state(DEFAULT_HAND_POSE, poses)
+            self._task = _TaskState(world, state, DEFAULT_HAND_POSE.copy())
             self._true = {n: p.copy() for n, p in self._rest.items()}
+
+    def execute_step(self, command: StepCommand) -> StepDeployment:
+        """One step in the task world from its state now; the world keeps what the step did (module
+        docstring). A step whose bodies the task does not hold is refused (``ValueError``)."""
+        with self._lock:
+            task = self._task
+        if task is None:
+            raise ValueError("no task has begun: a step is executed within a task (begin_task)")
+        step = command.step()
+        batch = task.world.run(
+            step, np.asarray(command.trajectory, dtype=float)[None], command.dt, task.state, keep_states=True
+        )
+        assert batch.final_states is not None
+        row = batch.row(0)
+        with self._lock:
+            task.state = batch.final_states[0].copy()
+            task.hand = batch.end_poses[0].copy()
+            hand = task.hand.copy()
+        metrics = {k: float(v) for k, v in row.items() if k != "success"}
+        return StepDeployment(bool(row["success"]), metrics, hand)
+
+    def end_job(self) -> None:
+        """Every object back to its resting pose (and no task world)."""
+        with self._lock:
+            self._task = None
+            self._true = {n: p.copy() for n, p in self._rest.items()}
+
+    @property
+    def task_bodies(self) -> tuple[str, ...]:
+        """The bodies of the task world now (none outside a task)."""
+        with self._lock:
+            return () if self._task is None else self._task.world.bodies
 
     def true_pose(self, target: str) -> Array:
         with self._lock:
+            task = self._task
+            if task is not None and target in task.world.bodies:
+                return task.world.body_poses(task.state)[target].copy()
             return self._true[resolve_object(target)].copy()
 
     def perceive(self, target: str) -> Perception:
@@ -182,7 +292,8 @@ class SimulatedRobot:
         return Perception(pose=pose, position_std=sigma, correlation=rho)
 
     def world_state(self) -> dict[str, Array]:
-        return {name: np.array(self.perceive(name).pose) for name in OBJECTS}
+        names = dict.fromkeys([*OBJECTS, *self.task_bodies])
+        return {name: np.array(self.perceive(name).pose) for name in names}
 
     # ------------------------------------------------------------------ acting
     def execute(self, reach: Array, dt: float, timing: GraspTiming, target: str) -> Deployment:
@@ -220,3 +331,16 @@ class SimulatedRobot:
             for sim in self._sims.values():
                 sim.close()
             self._sims.clear()
+            for world in self._task_worlds.values():
+                world.close()
+            self._task_worlds.clear()
+            self._task = None
+
+
+@dataclass(eq=False)
+class _TaskState:
+    """The task world of a running task: its scenes, its full physics state now, the hand's pose."""
+
+    world: TaskWorld
+    state: Array
+    hand: Array

@@ -38,7 +38,7 @@ import zenoh
 from numpy.typing import ArrayLike, NDArray
 
 from avatar_station.config import ROBOT_ENDPOINT, RobotDriverConfig, RobotSettings
-from avatar_station.robot import Deployment, Perception
+from avatar_station.robot import Deployment, Perception, StepCommand, StepDeployment
 from avatar_station.robot_protocol import (
     STATE_KEY,
     DriverState,
@@ -51,6 +51,8 @@ from avatar_station.robot_protocol import (
     perception_from_plain,
     pose,
     request,
+    step_deployment_from_plain,
+    step_to_plain,
     timing_to_plain,
     world_from_plain,
 )
@@ -209,6 +211,27 @@ class RobotClient:
         with self._lock:
             self._job = job
         self._command("begin_job", target=target, demo_pose=list(job.demo_pose))
+
+    def begin_task(self, bodies: list[str], support: str) -> None:
+        """A task of several steps begins on the robot: its world holds ``bodies`` (waits for the robot
+        while it is unreachable; a restarted driver re-enters it from the job context)."""
+        with contextlib.suppress(RobotUnavailable):
+            self.state()
+        with self._lock:
+            job = self._job
+            if job is not None:
+                job = JobContext(job.target, job.demo_pose, tuple(bodies), support)
+                self._job = job
+        self._command("begin_task", bodies=list(bodies), support=support)
+
+    def execute_step(self, command: StepCommand) -> StepDeployment:
+        reply = self._command(
+            "execute_step",
+            timeout=self.settings.execute_timeout,
+            request=uuid.uuid4().hex,
+            **step_to_plain(command),
+        )
+        return self._valid(lambda: step_deployment_from_plain(reply.data))
 
     def end_job(self) -> None:
         """The job is over: one try (a driver that is down has no job to end; the next begins afresh)."""

@@ -58,6 +58,7 @@ from avatar_station.robot_protocol import (
     perception_to_plain,
     reply_ok,
     reply_refused,
+    step_deployment_to_plain,
     world_to_plain,
 )
 from common.runner import Supervisor, close_within
@@ -175,6 +176,9 @@ class RobotDriver:
             self._busy = op
         try:
             return self._run(req)
+        except ProtocolError as exc:
+            log.warning("refused a %s request: %s", op, exc)
+            return reply_refused(self.boot, exc.reason, exc.message)
         except Exception as exc:  # the robot could not do it: said, not fatal
             log.exception("the robot could not %s", op)
             return reply_refused(self.boot, "robot_error", f"{type(exc).__name__}: {exc}")
@@ -187,7 +191,10 @@ class RobotDriver:
         if req.job is not None and req.op != "begin_job" and req.job != self._job:
             # A command of a job this driver has not begun: it was restarted in the middle of the job.
             log.info("re-entering the job for %s (the driver started after it began)", req.job.target)
-            robot.begin_job(req.job.target, req.job.demo_pose)
+            if req.job.bodies and req.job.support is not None:
+                robot.begin_task(list(req.job.bodies), req.job.support)  # afresh: module docstring
+            else:
+                robot.begin_job(req.job.target, req.job.demo_pose)
             with self._lock:
                 self._job = req.job
         match req.op:
@@ -197,6 +204,41 @@ class RobotDriver:
                 with self._lock:
                     self._job = JobContext(req.target, tuple(req.demo_pose.tolist()))
                 return reply_ok(self.boot)
+            case "begin_task":
+                assert req.support is not None
+                try:
+                    robot.begin_task(list(req.bodies), req.support)
+                except ValueError as exc:
+                    raise ProtocolError("refused", str(exc)) from None
+                with self._lock:
+                    self._job = req.job
+                return reply_ok(self.boot)
+            case "execute_step":
+                assert req.step is not None and req.request_id is not None
+                last = self._last_execute
+                if last is not None and last[0] == req.request_id:
+                    return last[1]  # a retried request: answered, not run twice
+                t0 = time.monotonic()
+                try:
+                    done = robot.execute_step(req.step)
+                except ValueError as exc:  # no task begun, or a body the task does not hold
+                    raise ProtocolError("refused", str(exc)) from None
+                duration = self.config.pace * (
+                    req.step.trajectory.shape[0] * req.step.dt + req.step.step().run_timing.duration
+                )
+                self.stop_event.wait(max(0.0, duration - (time.monotonic() - t0)))
+                answer = reply_ok(self.boot, **step_deployment_to_plain(done))
+                with self._lock:
+                    self._last_execute = (req.request_id, answer)
+                    self._executions += 1
+                log.info(
+                    "executed a %s step of %s in %.2f s: success %s",
+                    req.step.kind,
+                    req.step.obj,
+                    time.monotonic() - t0,
+                    done.success,
+                )
+                return answer
             case "end_job":
                 robot.end_job()
                 with self._lock:

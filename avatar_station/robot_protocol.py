@@ -7,7 +7,8 @@ asks them. These keys are local to the remote site: the netem relay forwards onl
 so nothing here crosses the link (docs/architecture.md#the-stations-and-the-link)::
 
     mmt/avatar/robot/state             the driver's state: boot id, scene, hand, joints, busy, job
-    mmt/avatar/robot/cmd/<op>          begin_job, end_job, hand_pose, perceive, world_state, execute
+    mmt/avatar/robot/cmd/<op>          begin_job, end_job, hand_pose, perceive, world_state, execute,
+                                       begin_task, execute_step
 
 Every payload is a msgpack map. A request carries ``v`` (:data:`VERSION`) and its arguments; a command
 also carries the ``job`` it belongs to (``{"target", "demo_pose"}`` or nil), so a driver restarted in the
@@ -15,6 +16,14 @@ middle of a job re-enters it before it acts (a restart never makes a job run in 
 an ``execute`` carries a ``request`` id, so a retried one is answered from the driver's memory instead of
 being run twice. A reply carries ``ok``, the driver's ``boot`` id (new at every start) and either the
 result or ``reason`` (a short code) and ``error`` (for people).
+
+A task of several steps (docs/architecture.md#tasks-of-several-steps) begins with ``begin_task``
+(``bodies``: the objects and pads it names, ``support``: the body the world may move) and runs one
+``execute_step`` per step (``kind``, ``object``, ``support``, ``trajectory``, ``dt``, ``timing`` a
+:class:`~common.sequence.StepTiming` map, ``dwell``, a ``request`` id); the driver's world persists from
+one step to the next, and the reply carries the step's ``success``, its measured ``metrics`` and the
+``hand`` pose it ended at. Its job context carries ``bodies`` and ``support``: a driver restarted in the
+middle of a task begins its world afresh (the steps done before the restart are lost with the process).
 
 Both sides validate everything they receive (:class:`ProtocolError`, with a reason code): a pose that is
 not 6 finite numbers, an array of the wrong shape, a NaN anywhere, an object the scene does not know, a
@@ -35,19 +44,36 @@ import numpy as np
 from numpy.typing import NDArray
 
 from avatar_station.evidence import SensorRecord
-from avatar_station.robot import Deployment, Perception
-from common.scene import OBJECTS, resolve_object
+from avatar_station.robot import Deployment, Perception, StepCommand, StepDeployment
+from common.scene import OBJECTS, PADS, resolve_object
+from common.sequence import StepTiming
 from common.sim import GraspTiming
+from common.vocabulary import STEP_KINDS
 
 Array = NDArray[np.float64]
 VERSION: Final = 1
 ROBOT_ROOT: Final = "mmt/avatar/robot"
 STATE_KEY: Final = f"{ROBOT_ROOT}/state"
-COMMANDS: Final = ("begin_job", "end_job", "hand_pose", "perceive", "world_state", "execute")
+COMMANDS: Final = (
+    "begin_job",
+    "end_job",
+    "hand_pose",
+    "perceive",
+    "world_state",
+    "execute",
+    "begin_task",
+    "execute_step",
+)
 COMMAND_KEYS: Final = f"{ROBOT_ROOT}/cmd/*"
 MAX_PAYLOAD: Final = 8 * 1024 * 1024
 MAX_STEPS: Final = 100_000
 """The longest reach trajectory a driver accepts (steps)."""
+MAX_BODIES: Final = 8
+"""The most bodies a task world holds."""
+MAX_DWELL: Final = 10.0
+"""s: the longest wait after a place a driver accepts."""
+MAX_METRICS: Final = 32
+"""The most measured quantities a step's reply may carry."""
 
 
 def command_key(op: str) -> str:
@@ -132,6 +158,20 @@ def object_name(value: Any, name: str = "object") -> str:
         raise ProtocolError("unknown_object", message) from None
 
 
+def body_name(value: Any, name: str = "body") -> str:
+    """An object (its canonical name) or a pad the scene knows: what a task's perception may name."""
+    if isinstance(value, str) and value in PADS:
+        return value
+    try:
+        return object_name(value, name)
+    except ProtocolError:
+        known = ", ".join([*OBJECTS, *PADS])
+        shown = value[:64] if isinstance(value, str) else type(value).__name__
+        raise ProtocolError(
+            "unknown_object", f"{name} {shown!r} is not a body of the scene ({known})"
+        ) from None
+
+
 def _plain(a: Array) -> list[Any]:
     return np.asarray(a, dtype=float).tolist()
 
@@ -139,13 +179,19 @@ def _plain(a: Array) -> list[Any]:
 # ---------------------------------------------------------------------------------------------- requests
 @dataclass(frozen=True)
 class JobContext:
-    """The job a command belongs to: the object it is for and the pose its demonstration claims."""
+    """The job a command belongs to: the object it is for and the pose its demonstration claims; for a
+    task of several steps, its ``bodies`` and the ``support`` its world may move (module docstring)."""
 
     target: str
     demo_pose: tuple[float, ...]
+    bodies: tuple[str, ...] = ()
+    support: str | None = None
 
     def to_plain(self) -> dict[str, Any]:
-        return {"target": self.target, "demo_pose": list(self.demo_pose)}
+        out: dict[str, Any] = {"target": self.target, "demo_pose": list(self.demo_pose)}
+        if self.bodies:
+            out.update(bodies=list(self.bodies), support=self.support)
+        return out
 
     @classmethod
     def from_plain(cls, data: Any) -> JobContext | None:
@@ -153,10 +199,47 @@ class JobContext:
             return None
         if not isinstance(data, Mapping):
             raise ProtocolError("bad_payload", "job must be a map with target and demo_pose, or nil")
+        bodies: tuple[str, ...] = ()
+        support: str | None = None
+        if data.get("bodies") is not None:
+            bodies, support = task_bodies(data.get("bodies"), data.get("support"), "job ")
         return cls(
             object_name(data.get("target"), "job target"),
             tuple(pose(data.get("demo_pose"), "job demo_pose").tolist()),
+            bodies,
+            support,
         )
+
+
+def task_bodies(value: Any, support: Any, prefix: str = "") -> tuple[tuple[str, ...], str]:
+    """A task's bodies (1..``MAX_BODIES`` known objects and pads, at least one object, no repeats) and its
+    support (one of them)."""
+    if not isinstance(value, list) or not 1 <= len(value) <= MAX_BODIES:
+        raise ProtocolError("bad_payload", f"{prefix}bodies must be a list of 1..{MAX_BODIES} body names")
+    names = tuple(body_name(v, f"{prefix}body") for v in value)
+    if len(set(names)) != len(names):
+        raise ProtocolError("bad_payload", f"{prefix}bodies names a body twice: {list(names)}")
+    if not any(n in OBJECTS for n in names):
+        raise ProtocolError("bad_payload", f"{prefix}bodies hold no object the hand can act on")
+    chosen = body_name(support, f"{prefix}support")
+    if chosen not in names:
+        raise ProtocolError("unknown_object", f"{prefix}support {chosen!r} is not one of the bodies")
+    return names, chosen
+
+
+def step_timing_to_plain(timing: StepTiming) -> dict[str, float]:
+    return {k: float(v) for k, v in asdict(timing).items()}
+
+
+def step_timing_from_plain(data: Any) -> StepTiming:
+    if not isinstance(data, Mapping) or set(data) != {f.name for f in fields(StepTiming)}:
+        names = ", ".join(f.name for f in fields(StepTiming))
+        raise ProtocolError("bad_payload", f"step timing must be a map of exactly {names}")
+    values = {k: _number(v, f"timing.{k}") for k, v in data.items()}
+    try:
+        return StepTiming(**values)
+    except ValueError as exc:
+        raise ProtocolError("bad_payload", str(exc)) from None
 
 
 def timing_to_plain(timing: GraspTiming) -> dict[str, float]:
@@ -191,6 +274,59 @@ class Request:
     dt: float | None = None
     timing: GraspTiming | None = None
     request_id: str | None = None
+    bodies: tuple[str, ...] = ()
+    support: str | None = None
+    step: StepCommand | None = None
+
+
+def _trajectory(value: Any, name: str) -> Array:
+    traj = floats(value, (-1, 6), name)
+    if traj.shape[0] > MAX_STEPS:
+        raise ProtocolError("bad_shape", f"{name} has {traj.shape[0]} steps, over {MAX_STEPS}")
+    return traj
+
+
+def _dt(value: Any) -> float:
+    dt = _number(value, "dt")
+    if not 0.0 < dt <= 1.0:
+        raise ProtocolError("bad_payload", f"dt must be in (0, 1] s, got {dt!r}")
+    return dt
+
+
+def _request_id(value: Any, what: str) -> str:
+    if not (isinstance(value, str) and 0 < len(value) <= 64):
+        raise ProtocolError("bad_payload", f"an {what} request needs a request id (1..64 characters)")
+    return value
+
+
+def _step_command(data: Mapping[str, Any]) -> StepCommand:
+    kind = data.get("kind")
+    if kind not in STEP_KINDS:
+        raise ProtocolError("bad_payload", f"step kind must be one of {', '.join(STEP_KINDS)}, got {kind!r}")
+    obj = object_name(data.get("object"), "step object")
+    raw_support = data.get("support")
+    support = None
+    if kind == "place":
+        support = body_name(raw_support, "step support")
+        if support == obj:
+            raise ProtocolError("bad_payload", f"step support {support!r} is the object it carries")
+    elif raw_support is not None:
+        raise ProtocolError("bad_payload", "a grasp step has no support")
+    trajectory = _trajectory(data.get("trajectory"), "trajectory")
+    if trajectory.shape[0] < 2:
+        raise ProtocolError("bad_shape", "a step's trajectory needs at least 2 poses")
+    dwell = _number(data.get("dwell"), "dwell")
+    if not 0.0 <= dwell <= MAX_DWELL:
+        raise ProtocolError("bad_payload", f"dwell must be in [0, {MAX_DWELL}] s, got {dwell!r}")
+    return StepCommand(
+        str(kind),
+        obj,
+        support,
+        trajectory,
+        _dt(data.get("dt")),
+        step_timing_from_plain(data.get("timing")),
+        dwell,
+    )
 
 
 def decode_request(op: str, payload: bytes) -> Request:
@@ -204,23 +340,58 @@ def decode_request(op: str, payload: bytes) -> Request:
         raise ProtocolError("bad_payload", f"the request names op {data.get('op')!r}, its key {op!r}")
     job = JobContext.from_plain(data.get("job"))
     target = None
-    if op in ("begin_job", "perceive", "execute"):
+    if op in ("begin_job", "execute"):
         target = object_name(data.get("target"), "target")
+    if op == "perceive":
+        target = body_name(data.get("target"), "target")
     if op == "begin_job":
         return Request(op, job, target=target, demo_pose=pose(data.get("demo_pose"), "demo_pose"))
+    if op == "begin_task":
+        bodies, support = task_bodies(data.get("bodies"), data.get("support"))
+        return Request(op, job, bodies=bodies, support=support)
     if op == "execute":
-        reach = floats(data.get("reach"), (-1, 6), "reach")
-        if reach.shape[0] > MAX_STEPS:
-            raise ProtocolError("bad_shape", f"reach has {reach.shape[0]} steps, over {MAX_STEPS}")
-        dt = _number(data.get("dt"), "dt")
-        if not 0.0 < dt <= 1.0:
-            raise ProtocolError("bad_payload", f"dt must be in (0, 1] s, got {dt!r}")
-        rid = data.get("request")
-        if not (isinstance(rid, str) and 0 < len(rid) <= 64):
-            raise ProtocolError("bad_payload", "an execute request needs a request id (1..64 characters)")
+        reach = _trajectory(data.get("reach"), "reach")
+        dt = _dt(data.get("dt"))
+        rid = _request_id(data.get("request"), "execute")
         timing = timing_from_plain(data.get("timing"))
         return Request(op, job, target=target, reach=reach, dt=dt, timing=timing, request_id=rid)
+    if op == "execute_step":
+        rid = _request_id(data.get("request"), "execute_step")
+        return Request(op, job, step=_step_command(data), request_id=rid)
     return Request(op, job, target=target)
+
+
+def step_to_plain(command: StepCommand) -> dict[str, Any]:
+    """An ``execute_step`` request's arguments."""
+    return {
+        "kind": command.kind,
+        "object": command.obj,
+        "support": command.support,
+        "trajectory": _plain(command.trajectory),
+        "dt": float(command.dt),
+        "timing": step_timing_to_plain(command.timing),
+        "dwell": float(command.dwell),
+    }
+
+
+def step_deployment_to_plain(d: StepDeployment) -> dict[str, Any]:
+    return {"success": bool(d.success), "metrics": dict(d.metrics), "hand": _plain(d.hand)}
+
+
+def step_deployment_from_plain(data: Mapping[str, Any]) -> StepDeployment:
+    """A step's outcome, validated (reason ``bad_record`` / ``not_finite`` / ``bad_pose``)."""
+    success = data.get("success")
+    if not isinstance(success, bool):
+        raise ProtocolError("bad_record", "step success must be a boolean")
+    raw = data.get("metrics")
+    if not isinstance(raw, Mapping) or len(raw) > MAX_METRICS:
+        raise ProtocolError("bad_record", f"step metrics must be a map of at most {MAX_METRICS} numbers")
+    metrics: dict[str, float] = {}
+    for k, v in raw.items():
+        if not (isinstance(k, str) and 0 < len(k) <= 32):
+            raise ProtocolError("bad_record", "step metric names must be strings of 1..32 characters")
+        metrics[k] = _number(v, f"step metric {k}")
+    return StepDeployment(success, metrics, pose(data.get("hand"), "step hand pose"))
 
 
 # ---------------------------------------------------------------------------------------------- replies
@@ -269,8 +440,8 @@ def perception_to_plain(target: str, p: Perception) -> dict[str, Any]:
 
 def perception_from_plain(data: Mapping[str, Any], target: str) -> Perception:
     """A perception of ``target`` (the reply must name that object)."""
-    seen = object_name(data.get("object"), "perceived object")
-    if seen != resolve_object(target):
+    seen = body_name(data.get("object"), "perceived object")
+    if seen != (target if target in PADS else resolve_object(target)):
         raise ProtocolError("unknown_object", f"asked to perceive {target!r}, the robot reported {seen!r}")
     p = pose(data.get("pose"), "perceived pose")
     stds = {k: _number(data.get(k, 0.0), k) for k in ("position_std", "yaw_std", "correlation")}
@@ -290,7 +461,7 @@ def world_from_plain(data: Mapping[str, Any]) -> dict[str, Array]:
         raise ProtocolError("bad_payload", "world_state must map object names to poses")
     out: dict[str, Array] = {}
     for name, value in objects.items():
-        canonical = object_name(name, "world_state object")
+        canonical = body_name(name, "world_state object")
         out[canonical] = pose(value, f"world_state pose of {canonical}")
     return out
 

@@ -53,7 +53,7 @@ from avatar_station.grasp_task import (
     PerceptionUncertainty,
     grasp_goal_bounds,
 )
-from avatar_station.learning import GoalBounds, LearningLoop, LoopResult, TaskResult
+from avatar_station.learning import GoalBounds, LearningLoop, LoopResult, TaskResult, UpdateReport
 from avatar_station.safety import CHECK_STEP, SafetyLimits, SafetyReport, check_trajectory
 from common.cost import CostWeights, acceleration_steps, rollout_cost, table_penalty
 from common.dmp import Dmp
@@ -345,11 +345,16 @@ class TaskLearning:
     nthread: int = 1
     place_margin: float = 2.0 / 3.0
     """A place learns until it lands within this fraction of the tolerance (:class:`StepTask`)."""
+    check_margin: bool = False
+    """Whether a place's check (the DMP alone, and the final plan) asks for the same margin: a plan that is
+    to be deployed on a robot whose world the simulation only approximates should not pass by a hair."""
     max_steps: int | None = None
     """Updates at most per learned step (``None``: the loop's ``max_updates``); the exploration still
     follows the schedule of ``max_updates`` (a capped run is the start of the full one)."""
     draws: Callable[[TaskStepPlan, Array], Draws] | None = None
     """Per step, given its decoded reference pose: the draws of a randomized world (default Gaussian)."""
+    progress: Callable[[TaskStepPlan, UpdateReport], None] | None = field(default=None, compare=False)
+    """Told after every learning update of a step (a pipeline publishes it; raising stops the planning)."""
 
     def __post_init__(self) -> None:
         if self.learning.world not in ("perceived", "randomized"):
@@ -442,11 +447,14 @@ def plan_task(
     settings: TaskLearning | None = None,
     seed: int = 0,
     world: TaskWorld | None = None,
+    state: ArrayLike | None = None,
 ) -> TaskPlan:
     """Plan ``steps`` (module docstring). ``poses``: every body's pose where the simulation starts (the
     perceived world, or for the experiments' oracle the true one); ``source``: the pose each step is
     decoded against; ``hand_start``: where the hand is (default ``DEFAULT_HAND_POSE``); ``world``: a
-    :class:`TaskWorld` to reuse (else one is built and closed)."""
+    :class:`TaskWorld` to reuse (else one is built and closed); ``state``: the full physics state of
+    ``world`` where the first step begins, instead of one built from ``poses`` and ``hand_start`` (a task
+    planned again from the middle: the carried object in the hand, the placed cubes where they are)."""
     settings = settings or TaskLearning()
     if not steps:
         raise ValueError("a task has at least one step")
@@ -456,7 +464,7 @@ def plan_task(
     own = world is None
     sim = world if world is not None else task_world(steps, poses, settings.nthread)
     try:
-        state0 = sim.initial_state(hand0, poses)
+        state0 = sim.initial_state(hand0, poses) if state is None else np.asarray(state, dtype=float).copy()
         dwells = _dwells(steps, task_kind, settings.final_dwell)
         alone = _check(sim, steps, dwells, state0, hand0, source, settings)
         plans: list[StepPlan] = []
@@ -570,6 +578,10 @@ def _simulate_step(
     assert batch.final_states is not None
     (report,) = envelope_reports(trajectory[None], policy.dt, run, settings.limits)
     row = batch.row(0)
+    if settings.check_margin and step.kind == "place":
+        row["success"] = (
+            bool(row["success"]) and row["placement_error"] <= settings.place_margin * PLACE_TOLERANCE
+        )
     plan = StepPlan(step, decoded, reference_pose, row, row, policy, trajectory, updates, loop, report, run)
     return _Simulated(plan, batch.final_states[0], batch.end_poses[0], state)
 
@@ -621,7 +633,10 @@ def _learn_step(
         place_margin=settings.place_margin,
     )
     steps = None if settings.max_steps is None else settings.max_steps + 1  # update 0 is the DMP alone
-    result = LearningLoop(decoded, task, learning.loop_settings(), seed=seed).run(max_steps=steps)
+    told = settings.progress
+    callback = None if told is None else (lambda report: told(step, report))
+    loop = LearningLoop(decoded, task, learning.loop_settings(), seed=seed, callback=callback)
+    result = loop.run(max_steps=steps)
     policy = replace(decoded, weights=result.policy.weights.copy(), goal=result.policy.goal.copy())
     hand = decoded.start
     return _simulate_step(

@@ -643,6 +643,32 @@ class JobStatus(WireMessage):
     story: Annotated[str, Field(max_length=MAX_TEXT)] | None = None
     """What the last failed attempt taught the avatar, in one line (human-readable; the predictive
     display shows it): the re-plan mode, the evidence used, the belief's spread before and after."""
+    step: Annotated[int, Field(ge=1, le=MAX_TASK_STEPS)] | None = None
+    """A task of several steps: the step the job is on (from 1). Absent for a single grasp (and from an
+    avatar that predates it: every step field is optional, so both sides of schema version 2 read both)."""
+    steps: Annotated[int, Field(ge=1, le=MAX_TASK_STEPS)] | None = None
+    """How many steps the task has."""
+    step_kind: Literal["grasp", "place"] | None = None
+    """What the step does."""
+    step_object: SceneObjectName | None = None
+    """The object the step's hand closes on or carries."""
+    step_status: Annotated[str, Field(max_length=32, pattern=r"^[a-z_]{1,32}$")] | None = None
+    """The step's own status (``planning``, ``learning``, ``deploying``, ``replanning``, ...)."""
+
+    @model_validator(mode="after")
+    def _steps_need_version_2(self) -> JobStatus:
+        fields = (self.step, self.steps, self.step_kind, self.step_object, self.step_status)
+        if self.schema_version == 1 and any(f is not None for f in fields):
+            raise PydanticCustomError(
+                "schema_version", "schema version 1 carries no step of a task; the step fields need version 2"
+            )
+        if self.step is not None and self.steps is not None and self.step > self.steps:
+            raise PydanticCustomError(
+                "step",
+                "step {step} is beyond the task's {steps} steps",
+                {"step": self.step, "steps": self.steps},
+            )
+        return self
 
 
 class JobResult(WireMessage):

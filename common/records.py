@@ -192,9 +192,11 @@ class Attempt(Record):
 # ---------------------------------------------------------------------------------------------- events
 class LearningUpdate(Record):
     """The event of one learning update (``kind = "update"``): the noise-free policy's cost, fingers and
-    success, the new roll-outs' costs, the exploration level and the update's wall time."""
+    success, the new roll-outs' costs, the exploration level and the update's wall time; in a task of
+    several steps, the ``step`` (from 1) it learns."""
 
     attempt: int
+    step: int | None = None
     world: str
     update: int
     rollout_costs: list[float] = Field(default_factory=list)
@@ -228,6 +230,43 @@ class DeploymentFailed(Record):
     attempt: int
     fingers: int
     lift: float
+
+
+class StepStatus(Record):
+    """One step of a task of several steps as the job runs it (docs/architecture.md#tasks-of-several-steps):
+    its position (``index``, from 0), ``kind`` (``grasp`` or ``place``), the ``object`` the hand closes on or
+    carries, its ``reference`` (that object, or the support), its ``status`` (``pending``, ``planning``,
+    ``learning``, ``deploying``, ``replanning``, ``succeeded``, ``failed``), whether its last deployment
+    succeeded on the robot (``success``; None before one), how many times it was deployed (``attempts``),
+    the learning updates it took over all its plans (``updates``), what the robot measured on its last
+    deployment (``measured``), and the evidence its last failed deployment gave (``evidence``)."""
+
+    index: int
+    kind: str
+    object: str
+    reference: str
+    status: str = "pending"
+    success: bool | None = None
+    attempts: int = 0
+    updates: int = 0
+    dmp_only_success: bool | None = None
+    measured: dict[str, float] = Field(default_factory=dict)
+    evidence: dict[str, Any] | None = None
+
+
+class StepEvent(Record):
+    """The event of a step changing its status (``kind = "step"``): the step (``step``, from 1, of
+    ``steps``), its kind, object and new status, and its attempts and updates so far."""
+
+    step: int
+    steps: int
+    kind: str
+    object: str
+    status: str
+    attempts: int = 0
+    updates: int = 0
+    success: bool | None = None
+    error: str | None = None
 
 
 # ---------------------------------------------------------------------------------------------- the job
@@ -280,6 +319,13 @@ class JobSummary(Record):
     costs: list[float] = Field(default_factory=list)
     """The noise-free policy's cost at every update, attempt after attempt."""
     attempts: list[Attempt] = Field(default_factory=list)
+    # A task of several steps.
+    task_kind: str | None = None
+    """``grasp`` for a single grasp; ``place`` or ``tower`` for a task of several steps."""
+    step: int | None = None
+    """The step the job is on (from 1), for a task of several steps."""
+    steps: list[StepStatus] = Field(default_factory=list)
+    """Every step of a task of several steps and how it went (empty for a single grasp)."""
     # The outcome.
     success: bool = False
     lifted: bool = False
@@ -298,6 +344,10 @@ class JobView(BaseModel):
     updated_at: float
     result_acknowledged: bool
     summary: JobSummary
+    step: int | None = Field(None, description="a task of several steps: the step it is on (from 1)")
+    steps: list[StepStatus] = Field(
+        default_factory=list, description="a task of several steps: every step and how it went"
+    )
     unreadable: list[str] = Field(
         default_factory=list,
         description="summary fields the store holds that this build cannot read (written by another build)",
@@ -328,6 +378,7 @@ EVENT_DATA: dict[str, type[Record]] = {
     "belief_update": BeliefUpdate,
     "robot_unreachable": RobotWait,
     "robot_back": RobotWait,
+    "step": StepEvent,
 }
 """The model of each event kind's data (``state`` events carry changed summary fields)."""
 

@@ -149,10 +149,10 @@ def test_the_avatar_rejects_a_bad_task_that_crossed_the_link(tower: m.JobRequest
     assert got.job_id == tower.job_id and got.reason == "invalid" and "cannot grasp" in got.message
 
 
-def test_the_avatar_refuses_a_valid_task_its_pipeline_cannot_run_yet(tower: m.JobRequest) -> None:
+def test_the_avatar_accepts_a_valid_task_of_several_steps(tower: m.JobRequest) -> None:
     got = parse_job_request(keys.job_request(tower.job_id), codec.encode(tower), max_size=MAX_SIZE)
-    assert not isinstance(got, Accepted)
-    assert got.reason == "unsupported_task" and "tower task of 4 steps" in got.message
+    assert isinstance(got, Accepted), got
+    assert got.request.task_kind == "tower" and len(got.request.then) == 3
 
 
 @pytest.mark.filterwarnings("ignore:overflow encountered")
