@@ -5,7 +5,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install demo grasp-demo test slow bench experiments experiments-full lint schemas clean
+.PHONY: install demo demo-tower grasp-demo test slow bench experiments experiments-full lint schemas clean
 
 $(STAMP): pyproject.toml input_station/console/package-lock.json $(wildcard scripts/*.sh)
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -23,6 +23,12 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/mmt-scenario run moon --object box --shift 0.10 0.05 --uncertainty 0.04 --seed 2 \
 		--report out/moon-report.json
+
+# The paper's tower over the same link: the base cube moved 10 cm and every body seen 2 cm off; the avatar
+# learns the places the evidence of a failed one shows it would miss, and builds the tower step by step.
+demo-tower: $(STAMP)
+	$(VENV)/bin/mmt-scenario run moon --task tower --shift 0.10 0.0 --uncertainty 0.02 --seed 2 \
+		--report out/moon-tower-report.json
 
 grasp-demo: $(STAMP)
 	MUJOCO_GL=egl $(PY) -m avatar_station.demo --object box --shift 0.08 0.05 --render out/demo.png

@@ -141,6 +141,7 @@ class TaskRun:
         ]
         self.max_attempts = min(job.request.task.max_attempts, pipeline.settings.max_attempts)
         self.updates = 0
+        self.rollouts = 0
         self.rec = rec
         self.looks = 0
 
@@ -261,7 +262,11 @@ class TaskRun:
             if self.status[i].dmp_only_success is None:
                 self._set(i, dmp_only_success=bool(planned.alone["success"]))
         if k == 0 and self.rec.summary.dmp_only_success is None:
-            self.rec = self.p._change(self.job.job_id, dmp_only_success=bool(plan.dmp_alone_success))
+            self.rec = self.p._change(
+                self.job.job_id,
+                dmp_only_success=bool(plan.dmp_alone_success),
+                timings=self.p._timings(self.rec, plan_ready_at=self.p.clock()),
+            )
         return plan
 
     def _progress(self, step: TaskStepPlan, report: UpdateReport) -> None:
@@ -270,6 +275,7 @@ class TaskRun:
         if report.update > 0:
             self.updates += 1
             self._set(k, updates=self.status[k].updates + 1)
+        self.rollouts += len(report.rollout_costs) + 1
         with self.p._lock:
             self.p._stats["updates_total"] += 1 if report.update > 0 else 0
             self.p._stats["rollouts_total"] += len(report.rollout_costs) + 1
@@ -292,6 +298,7 @@ class TaskRun:
                 wall_time=float(report.wall_time),
             ),
             updates=self.updates,
+            rollouts=self.rollouts,
             best_cost=float(report.best_cost),
             final_cost=float(report.mean_cost),
             steps=self.status,

@@ -1,8 +1,8 @@
 """``mmt-scenario``: run one demonstration end to end through a named delay scenario.
 
     mmt-scenario list
-    mmt-scenario run NAME [--object box|cylinder|cube] [--shift DX DY] [--uncertainty M]
-                          [--scene floating|arm] [--learner pi2|pibb|power|enac] [--seed N]
+    mmt-scenario run NAME [--task grasp|place|tower] [--object box|cylinder|cube] [--shift DX DY]
+                          [--uncertainty M] [--scene floating|arm] [--learner pi2|pibb|power|enac] [--seed N]
                           [--report FILE] [--workers N]
                           [--attach --input-url URL --avatar-url URL --token T] [--keep DIR]
 
@@ -22,6 +22,13 @@ on the 7-DoF arm, whose reach and joint limits make large shifts fail too.
 The report's ``timeline`` is seconds from the moment the demonstration is submitted (all daemons run on
 this machine's clock): ``demo_sent`` (the input station sent it), ``received_at_avatar``, ``plan_ready``,
 ``deployed``, ``result_at_input``. ``one_way_delay_s`` is the mean uplink delay the relay measured.
+
+``--task place`` or ``--task tower`` demonstrates a task of several steps instead
+(docs/architecture.md#tasks-of-several-steps: cube1 put on the pad, or the three-cube tower): ``--shift``
+then moves the task's support (the pad, or the tower's base cube1) after the demonstration, and
+``--uncertainty`` applies to every perception (the driver's error is the same for every body). The
+report's ``task`` names it and ``steps`` lists every step with its ``kind``, ``object``, ``status``,
+``attempts`` and ``updates`` (a grasp's one step too).
 
 A scenario with outage windows (``haptics2-outage``) is a test of custody: its report's ``outage`` says how
 many samples the windows dropped in each direction and when an anchored window opened, and a run whose
@@ -47,7 +54,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from common.records import JobSummary
-from common.vocabulary import DEFAULT_LEARNER, DEFAULT_SCENE, LEARNERS, OBJECT_KINDS, SCENE_KINDS
+from common.vocabulary import DEFAULT_LEARNER, DEFAULT_SCENE, LEARNERS, OBJECT_KINDS, SCENE_KINDS, TASKS
 from common.zenoh_config import free_loopback_endpoint
 from netem.scenario import load_scenario, scenario_names
 
@@ -80,6 +87,7 @@ def _free_port() -> int:
 class RunOptions:
     scenario: str
     object: str = "box"
+    task: str = "grasp"
     shift: tuple[float, float] = (0.0, 0.0)
     uncertainty: float = 0.0
     scene: str = DEFAULT_SCENE
@@ -315,6 +323,11 @@ def _progress_line(job: dict[str, Any]) -> str:
         parts.append(f"best cost {cost:.3f}")
     if status.get("fingers") is not None:
         parts.append(f"fingers {status['fingers']}")
+    if status.get("step") is not None:
+        parts.append(
+            f"step {status['step']}/{status.get('steps')} {status.get('step_kind')} {status.get('step_object')}"
+            f" ({status.get('step_status')})"
+        )
     return "  ".join(parts)
 
 
@@ -397,15 +410,19 @@ class Stack:
         seed: int = 0,
         learner: str = DEFAULT_LEARNER,
         object_pose: Sequence[float] | None = None,
+        task_kind: str = "grasp",
         **task: Any,
     ) -> dict[str, Any]:
-        """A scripted demonstration of ``object_kind`` through the input station's API (against the local
-        model's view of the object unless ``object_pose`` is given)."""
+        """A scripted demonstration of ``object_kind`` (or of the task ``task_kind``: its objects are its
+        own) through the input station's API (against the local model's view of the object unless
+        ``object_pose`` is given)."""
         body: dict[str, Any] = {
             "object": object_kind,
             "scripted": {"seed": seed},
             "task": {"learner": learner, "seed": seed, **task},
         }
+        if task_kind != "grasp":
+            body["task_kind"] = task_kind
         if object_pose is not None:
             body["object_pose"] = [float(v) for v in object_pose]
         return http_json("POST", f"{self.input_url}/demonstrations", body, token=self.token)
@@ -443,7 +460,7 @@ def run_scenario(opts: RunOptions) -> dict[str, Any]:
     try:
         with stack:
             t0 = time.time()
-            submitted = stack.submit(opts.object, seed=opts.seed, learner=opts.learner)
+            submitted = stack.submit(opts.object, seed=opts.seed, learner=opts.learner, task_kind=opts.task)
             job_id = submitted["job_id"]
             say(
                 f"demonstration sent as job {job_id} ({submitted['request_bytes']} bytes on the wire, "
@@ -489,8 +506,10 @@ def build_report(
         return None if t is None else round(t - t0, 4)
 
     up = (relay_stats or {}).get("up", {}).get("delay", {})
+    steps = step_log(s, opts.object)
     return {
         "scenario": opts.scenario,
+        "task": opts.task,
         "object": opts.object,
         "shift": list(opts.shift),
         "uncertainty": opts.uncertainty,
@@ -503,7 +522,8 @@ def build_report(
         "replan_mode": s.replan_mode,
         "updates": s.updates,
         "rollouts": s.rollouts,
-        "attempts": len(s.attempts),
+        "attempts": len(s.attempts) if not s.steps else sum(x["attempts"] for x in steps),
+        "steps": steps,
         "attempt_log": attempt_log(s),
         "final_cost": s.final_cost,
         "fingers": s.fingers,
@@ -525,6 +545,43 @@ def build_report(
         "relay": relay_stats,
         "exit_codes": exit_codes,
     }
+
+
+def step_log(s: JobSummary, target: str) -> list[dict[str, Any]]:
+    """Every step of the job with its ``kind``, ``object``, ``status`` (``succeeded``, ``failed``, or where
+    it stopped), ``attempts`` (deployments) and ``updates`` (learning); a single grasp is its one step."""
+    if s.steps:
+        return [
+            {
+                "step": x.index + 1,
+                "kind": x.kind,
+                "object": x.object,
+                "reference": x.reference,
+                "status": x.status,
+                "success": x.success,
+                "attempts": x.attempts,
+                "updates": x.updates,
+                "dmp_only_success": x.dmp_only_success,
+                "measured": x.measured,
+            }
+            for x in s.steps
+        ]
+    deployed = [a for a in s.attempts if a.deployment is not None]
+    status = "succeeded" if s.success else ("failed" if deployed or s.error else "pending")
+    return [
+        {
+            "step": 1,
+            "kind": "grasp",
+            "object": s.object_kind or target,
+            "reference": s.object_kind or target,
+            "status": status,
+            "success": s.success if deployed else None,
+            "attempts": len(deployed),
+            "updates": s.updates,
+            "dmp_only_success": s.dmp_only_success,
+            "measured": {},
+        }
+    ]
 
 
 def _cm(v: float | None) -> float | None:
@@ -665,12 +722,13 @@ def summary(report: dict[str, Any]) -> str:
     lines = [
         "",
         f"job {report['job_id']}: {report['status'].upper()}",
-        f"  object {report['object']} moved by {report['shift']} m, perceived {report['uncertainty']} m off; "
+        f"  {_moved(report)} moved by {report['shift']} m, perceived {report['uncertainty']} m off; "
         f"{report.get('scene', 'floating')} scene, learner {report['learner']}, seed {report['seed']}",
         f"  DMP alone {'passed' if report['dmp_only_success'] else 'failed'} the check against the prior "
         f"belief; {report['updates']} learning updates, {report['rollouts']} simulated roll-outs, "
         f"{report['attempts']} deployment attempt(s), re-plan mode {report.get('replan_mode')}",
         *story(report),
+        *_step_lines(report),
         f"  fingers {report['fingers']}, lifted {report['lifted']}, final cost "
         f"{report['final_cost'] if report['final_cost'] is None else round(report['final_cost'], 4)}",
         f"  one-way delay measured on the link: {'—' if delay is None else f'{delay * 1000:.1f} ms'}",
@@ -697,6 +755,23 @@ def summary(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _moved(report: dict[str, Any]) -> str:
+    task = report.get("task", "grasp")
+    return f"object {report['object']}" if task == "grasp" else f"{task}: its support"
+
+
+def _step_lines(report: dict[str, Any]) -> list[str]:
+    steps = report.get("steps") or []
+    if report.get("task", "grasp") == "grasp":
+        return []
+    return [
+        f"  step {x['step']}: {x['kind']} {x['object']}"
+        + (f" on {x['reference']}" if x["kind"] == "place" else "")
+        + f": {x['status']}, {x['attempts']} attempt(s), {x['updates']} update(s)"
+        for x in steps
+    ]
+
+
 # ---------------------------------------------------------------------------------------------- CLI
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
@@ -712,6 +787,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     r.add_argument("name", help="a named scenario (mmt-scenario list) or a scenario TOML file")
     r.add_argument(
+        "--task",
+        choices=TASKS.names(),
+        default="grasp",
+        help="grasp one object (default), place cube1 on the pad, or build the tower of three cubes",
+    )
+    r.add_argument(
         "--object", choices=OBJECT_KINDS.names(), default="box", help="what to grasp (default box)"
     )
     r.add_argument(
@@ -720,14 +801,16 @@ def _parser() -> argparse.ArgumentParser:
         type=float,
         metavar=("DX", "DY"),
         default=(0.0, 0.0),
-        help="metres the object moves from its resting pose during the delay (default 0 0)",
+        help="metres the object (a task: its support, the pad or the tower's base) moves from its resting "
+        "pose during the delay (default 0 0)",
     )
     r.add_argument(
         "--uncertainty",
         type=float,
         default=0.0,
         metavar="M",
-        help="metres off the avatar perceives the object, in a direction drawn from --seed (0 to 0.5)",
+        help="metres off the avatar perceives the object (a task: every body), in a direction drawn from "
+        "--seed (0 to 0.5)",
     )
     r.add_argument(
         "--scene",
@@ -779,9 +862,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not 0.0 <= args.uncertainty <= 0.5:
         print("mmt-scenario: --uncertainty must be between 0 and 0.5 m", file=sys.stderr)
         return 2
+    if args.task != "grasp" and args.scene != "floating":
+        print("mmt-scenario: tasks of several steps run in the floating scene only", file=sys.stderr)
+        return 2
     opts = RunOptions(
         scenario=args.name,
         object=args.object,
+        task=args.task,
         shift=(float(args.shift[0]), float(args.shift[1])),
         uncertainty=args.uncertainty,
         scene=args.scene,
