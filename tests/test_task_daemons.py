@@ -2,7 +2,10 @@
 subprocesses, linked on loopback): the input station cuts an uploaded or scripted demonstration into steps
 and shows them, refuses a demonstration that cannot be a task with 422 and its reason (and keeps no job),
 and the avatar rejects a bad task that crossed the link anyway with the reason in its status; a valid task
-of several steps is rejected as ``unsupported_task`` until the pipeline deploys steps."""
+of several steps is deployed step by step, its status naming the step it is on at the avatar
+(``/jobs/{id}``, its events) and on the downlink (the input station's view); over the ``moon`` link, with the
+tower's base cube moved and every cube perceived 2 cm off, the tower is built through learning on the
+place that failed."""
 
 from __future__ import annotations
 
@@ -20,7 +23,7 @@ from common.scripted_operator import scripted_task_demo
 from common.transport import Transport
 from common.zenoh_config import ZenohSettings, wait_matching
 from input_station.demo_files import to_csv
-from input_station.scenario import Stack, http_json, wait_until
+from input_station.scenario import RunOptions, Stack, http_json, wait_until
 from input_station.steps import encode_task
 
 TOWER_STEPS = [
@@ -58,7 +61,16 @@ def _final_status(stack: Stack, job_id: str, timeout: float = 60.0) -> dict[str,
     return wait_until(done, timeout, f"job {job_id}'s final status at the input station")
 
 
-def test_a_scripted_tower_is_cut_into_steps_shown_and_refused_whole_at_the_avatar(lan_stack: Stack) -> None:
+def _events(stack: Stack, job_id: str) -> list[dict[str, Any]]:
+    return http_json("GET", f"{stack.avatar_url}/jobs/{job_id}/events")
+
+
+def _step_story(events: list[dict[str, Any]]) -> list[tuple[int, str]]:
+    """``(step, status)`` of every ``step`` event, in order."""
+    return [(e["data"]["step"], e["data"]["status"]) for e in events if e["kind"] == "step"]
+
+
+def test_a_scripted_tower_is_cut_into_steps_and_deployed_step_by_step(lan_stack: Stack) -> None:
     answer = _post(lan_stack, {"scripted": {"seed": 1}, "task_kind": "tower"})
     assert answer.status_code == 201, answer.text
     job = answer.json()
@@ -66,16 +78,30 @@ def test_a_scripted_tower_is_cut_into_steps_shown_and_refused_whole_at_the_avata
     assert job["object_kind"] == "cube"
     view = lan_stack.input_job(job["job_id"])
     assert view["meta"]["task_kind"] == "tower" and view["meta"]["steps"] == TOWER_STEPS
-    # Valid, it crosses the link; the avatar's pipeline runs single grasps only, so it says so instead of
-    # running the first grasp and calling the job done.
-    final = _final_status(lan_stack, job["job_id"])
-    assert final["status"]["state"] == "rejected"
-    assert (
-        final["status"]["error"].startswith("unsupported_task")
-        and "tower task of 4 steps" in (final["status"]["error"])
+    # Valid, it crosses the link and the avatar runs it step by step (no error here: the DMP alone).
+    final = _final_status(lan_stack, job["job_id"], timeout=240)
+    assert final["status"]["state"] == "succeeded", final["status"]
+    status = final["status"]
+    assert (status["step"], status["steps"], status["step_kind"], status["step_object"]) == (
+        4,
+        4,
+        "place",
+        "cube3",
     )
+    assert status["step_status"] == "succeeded"
     at_avatar = lan_stack.avatar_job(job["job_id"])
-    assert at_avatar["state"] == "rejected" and at_avatar["summary"]["reason"] == "unsupported_task"
+    assert at_avatar["state"] == "succeeded" and at_avatar["step"] == 4
+    steps = at_avatar["steps"]
+    assert [(s["kind"], s["reference"]) for s in steps] == [(t["kind"], t["reference"]) for t in TOWER_STEPS]
+    assert all(s["status"] == "succeeded" and s["success"] and s["attempts"] == 1 for s in steps), steps
+    assert steps[3]["measured"]["placement_error"] < 0.015 and steps[3]["measured"]["on_support"] == 1.0
+    story = _step_story(_events(lan_stack, job["job_id"]))
+    deployed = [k for k, status in story if status == "deploying"]
+    assert deployed == [1, 2, 3, 4], story  # one step after the other, each once
+    assert story.index((4, "deploying")) > story.index((3, "succeeded")) > story.index((2, "succeeded"))
+    # The downlink carried the step while the job ran: the input station saw other steps than the last.
+    seen = {v["state"] for v in final["views"]}
+    assert "deploying" in seen
 
 
 def test_a_single_grasp_upload_is_unchanged(lan_stack: Stack) -> None:
@@ -198,3 +224,36 @@ def test_a_task_upload_keeps_the_other_fields(lan_stack: Stack, field: str) -> N
         {"kind": "place", "reference": "pad"},
     ]
     assert job["meta"]["learner"] == ("power" if field == "learner" else "pi2")
+
+
+def test_a_tower_over_the_moon_link_learns_the_failing_place_and_stands() -> None:
+    """The issue's test: the tower's base cube moved 10 cm during the delay and every cube seen 2 cm off
+    (the driver's error, the same for every look); the first place lands off centre on the robot, where
+    cube2 came to rest tells the avatar where cube1 is, and the re-planned place is learned and succeeds."""
+    opts = RunOptions("moon", workers=0, shift=(0.10, 0.0), uncertainty=0.02, seed=2, quiet=True)
+    stack = Stack(opts)
+    try:
+        with stack:
+            answer = stack.submit("cube", seed=2, task_kind="tower")
+            job_id = answer["job_id"]
+            final = _final_status(stack, job_id, timeout=480)
+            at_avatar = stack.avatar_job(job_id)
+            events = _events(stack, job_id)
+        assert stack.exit_codes == {"avatar": 0, "input": 0, "netem": 0}, stack.exit_codes
+    finally:
+        stack.cleanup()
+    assert final["status"]["state"] == "succeeded", (final["status"], at_avatar["summary"].get("error"))
+    steps = at_avatar["steps"]
+    assert all(s["status"] == "succeeded" for s in steps), steps
+    place = steps[1]
+    assert place["attempts"] == 2 and place["updates"] > 0, place  # failed once, then learned
+    evidence = place["evidence"]
+    assert evidence["rests_on_support"] and evidence["kind"] == "place"
+    assert evidence["after"]["position_spread"] < evidence["before"]["position_spread"] / 2
+    assert steps[0]["attempts"] == 2  # cube2 was picked up again from cube1
+    story = _step_story(events)
+    assert story.index((2, "replanning")) < story.index((2, "succeeded")), story
+    learned = [e["data"] for e in events if e["kind"] == "update" and e["data"]["update"] > 0]
+    assert learned and {e["step"] for e in learned} <= {2, 4}, learned
+    assert at_avatar["summary"]["updates"] == sum(s["updates"] for s in steps) == len(learned)
+    assert final["status"]["step"] == 4 and final["status"]["update_count"] == len(learned)
