@@ -167,11 +167,11 @@ def _command() -> list[str]:
 _MODULE_MAIN = "import sys; from input_station.scenario import main; sys.exit(main())"
 
 
-def make_demo_arguments() -> list[str]:
-    """The arguments of the ``mmt-scenario`` command in the Makefile's ``demo`` recipe."""
+def make_demo_arguments(target: str = "demo") -> list[str]:
+    """The arguments of the ``mmt-scenario`` command in the Makefile's ``target`` recipe."""
     text = (ROOT / "Makefile").read_text()
-    recipe = re.search(r"^demo:[^\n]*\n((?:\t[^\n]*\n)+)", text, re.MULTILINE)
-    assert recipe is not None, "the Makefile has a demo recipe"
+    recipe = re.search(rf"^{re.escape(target)}:[^\n]*\n((?:\t[^\n]*\n)+)", text, re.MULTILINE)
+    assert recipe is not None, f"the Makefile has a {target} recipe"
     words = shlex.split(recipe.group(1).replace("\\\n", " "))
     start = next(i for i, w in enumerate(words) if w.endswith("/mmt-scenario"))
     return words[start + 1 :]
@@ -265,6 +265,34 @@ def test_make_demo_runs_the_moon_job_with_a_replan(
     assert f"{report['attempts']} deployment attempt(s)" in done.stdout and "link up" in done.stdout
 
 
+def test_make_demo_tower_builds_the_tower_over_the_moon_link_step_by_step(tmp_path: Path) -> None:
+    """``make demo-tower`` (named in the README): the tower over the moon link, its base cube moved and every
+    cube seen 2 cm off; the report says how each step went."""
+    args = make_demo_arguments("demo-tower")
+    assert args[:4] == ["run", "moon", "--task", "tower"] and "--report" in args, args
+    assert "make demo-tower" in (ROOT / "README.md").read_text()
+    args[args.index("--report") + 1] = str(tmp_path / "tower.json")
+    done = _run([*args, "--workers", "0"], timeout=900)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    report = json.loads((tmp_path / "tower.json").read_text())
+    assert (report["task"], report["status"], report["shift"]) == ("tower", "succeeded", [0.10, 0.0])
+    steps = report["steps"]
+    assert [(s["kind"], s["object"]) for s in steps] == [
+        ("grasp", "cube2"),
+        ("place", "cube2"),
+        ("grasp", "cube3"),
+        ("place", "cube3"),
+    ]
+    assert all(s["status"] == "succeeded" and s["attempts"] >= 1 for s in steps), steps
+    assert steps[1]["attempts"] >= 2 and steps[1]["updates"] > 0, steps[1]
+    assert report["updates"] == sum(s["updates"] for s in steps) and report["attempts"] == sum(
+        s["attempts"] for s in steps
+    )
+    for s in steps:
+        assert f"step {s['step']}: {s['kind']} {s['object']}" in done.stdout
+    print("\n" + "\n".join(line for line in done.stdout.splitlines() if line.startswith("  ")))
+
+
 def test_list_names_every_scenario_with_its_delay() -> None:
     done = _run(["list"], timeout=120)
     assert done.returncode == 0, done.stderr
@@ -280,9 +308,11 @@ def test_list_names_every_scenario_with_its_delay() -> None:
         (["run", "mars"], "unknown scenario 'mars'"),
         (["run", "lan", "--uncertainty", "0.9"], "--uncertainty must be between 0 and 0.5 m"),
         (["run", "lan", "--object", "sphere"], "invalid choice: 'sphere'"),
+        (["run", "lan", "--task", "stack"], "invalid choice: 'stack'"),
+        (["run", "lan", "--task", "tower", "--scene", "arm"], "floating scene only"),
         ([], "the following arguments are required"),
     ],
-    ids=["unknown-scenario", "uncertainty", "object", "no-command"],
+    ids=["unknown-scenario", "uncertainty", "object", "task", "task-on-arm", "no-command"],
 )
 def test_bad_arguments_exit_2_naming_the_problem(args: list[str], words: str) -> None:
     done = _run(args, timeout=120)

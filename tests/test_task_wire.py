@@ -188,3 +188,37 @@ def test_the_avatar_checks_every_steps_poses_against_the_workspace(tower: m.JobR
     got = parse_job_request(keys.job_request(request.job_id), codec.encode(request), max_size=MAX_SIZE)
     assert not isinstance(got, Accepted)
     assert got.reason == "bad_pose" and got.message.startswith("step 3's reference_pose"), got.message
+
+
+def test_a_status_names_the_step_within_version_2_and_without_it_still_decodes() -> None:
+    job_id = keys.new_job_id()
+    status = m.JobStatus(
+        job_id=job_id,
+        seq=3,
+        state="deploying",
+        step=2,
+        steps=4,
+        step_kind="place",
+        step_object="cube2",
+        step_status="deploying",
+    )
+    back = codec.decode(codec.encode(status), expect=m.JobStatus)
+    assert (back.step, back.steps, back.step_kind, back.step_object, back.step_status) == (
+        2,
+        4,
+        "place",
+        "cube2",
+        "deploying",
+    )
+    # What an avatar of before the step fields sent (version 2, none of them) decodes, with no step.
+    older = msgpack.unpackb(codec.encode(status), raw=False)
+    for name in ("step", "steps", "step_kind", "step_object", "step_status"):
+        older.pop(name)
+    plain = codec.decode(msgpack.packb(older, use_bin_type=True), expect=m.JobStatus)
+    assert plain.step is None and plain.steps is None and plain.state == "deploying"
+    with pytest.raises(ValueError, match="schema version 1 carries no step"):
+        status.at_version(1)
+    assert m.JobStatus(job_id=job_id, seq=1, state="learning").at_version(1).schema_version == 1
+    for bad in ({"step": 5, "steps": 4}, {"step": 0}, {"step_kind": "throw"}, {"step_status": "Deploying!"}):
+        with pytest.raises(ValidationError):
+            m.JobStatus(job_id=job_id, seq=1, state="learning", **bad)
