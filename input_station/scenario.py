@@ -325,8 +325,8 @@ def _progress_line(job: dict[str, Any]) -> str:
         parts.append(f"fingers {status['fingers']}")
     if status.get("step") is not None:
         parts.append(
-            f"step {status['step']}/{status.get('steps')} {status.get('step_kind')} {status.get('step_object')}"
-            f" ({status.get('step_status')})"
+            f"step {status['step']}/{status.get('steps')} {status.get('step_kind')} "
+            f"{status.get('step_object')} ({status.get('step_status')})"
         )
     return "  ".join(parts)
 
@@ -729,8 +729,7 @@ def summary(report: dict[str, Any]) -> str:
         f"{report['attempts']} deployment attempt(s), re-plan mode {report.get('replan_mode')}",
         *story(report),
         *_step_lines(report),
-        f"  fingers {report['fingers']}, lifted {report['lifted']}, final cost "
-        f"{report['final_cost'] if report['final_cost'] is None else round(report['final_cost'], 4)}",
+        *_grasp_lines(report),
         f"  one-way delay measured on the link: {'—' if delay is None else f'{delay * 1000:.1f} ms'}",
         "  timeline (s):  sent "
         + fmt(t["demo_sent"])
@@ -758,6 +757,14 @@ def summary(report: dict[str, Any]) -> str:
 def _moved(report: dict[str, Any]) -> str:
     task = report.get("task", "grasp")
     return f"object {report['object']}" if task == "grasp" else f"{task}: its support"
+
+
+def _grasp_lines(report: dict[str, Any]) -> list[str]:
+    cost = report["final_cost"]
+    line = f"final cost {cost if cost is None else round(cost, 4)}"
+    if report.get("task", "grasp") != "grasp":
+        return [f"  {line}"]
+    return [f"  fingers {report['fingers']}, lifted {report['lifted']}, {line}"]
 
 
 def _step_lines(report: dict[str, Any]) -> list[str]:
