@@ -187,6 +187,10 @@ class PipelineSettings(BaseModel):
     """Whether re-planning learns the goal too (with a learner that can). ``replan_goal_learning``, its
     name before the learning settings had one set of names, is still read."""
     replan_max_updates: Annotated[int, Field(ge=1, le=1000)] = 100
+    task_step_max_updates: Annotated[int, Field(ge=1, le=1000)] = 30
+    """A task of several steps: learning updates per failing step and plan at most (the job's own
+    ``max_updates`` if lower). The places of the tower learned in 3 to 13 updates in the experiments
+    (docs/results/tasks); a step that does not learn within this is not deployed, and the job says so."""
     world_interval: Annotated[float, Field(gt=0.0, le=3600.0)] = 5.0
     """Seconds between WorldState publications (one is also sent after every perception)."""
 

@@ -95,6 +95,8 @@ def job_render_input(store: JobStore, job_id: str, scene: str) -> RenderInput:
     rec = store.get(job_id)
     if rec is None:
         raise KeyError(job_id)
+    if rec.summary.steps:
+        raise NoTrajectory(f"job {job_id} is a task of several steps: this route draws single grasps only")
     attempts = rec.summary.attempts
     policy, attempt = None, -1
     for a in range(len(attempts), -1, -1):  # the newest stored policy (one may be stored just now)

@@ -9,6 +9,10 @@ hardware driver would give it, over the site's local Zenoh keys (:mod:`avatar_st
 exits); a driver already running (a hardware driver, or this one under its own service) is attached to
 with ``robot.attach = true``.
 
+A task of several steps (``begin_task``, then one ``execute_step`` per step) runs in one world that
+persists from step to step in this process (:meth:`~avatar_station.robot.SimulatedRobot.begin_task`); a
+step outside a task, or one naming a body the task does not hold, is refused (``refused``).
+
 Two threads serve two queryables, each draining its own channel (Zenoh's callbacks never run MuJoCo):
 ``state`` answers at once, even while a trajectory executes; commands run one at a time, in order. A
 request that does not validate gets a reply that says why (``ok = false``, a reason code); nothing a

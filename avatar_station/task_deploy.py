@@ -35,7 +35,9 @@ steps (docs/architecture.md#what-knows-the-truth). A task job (:class:`TaskRun`)
    starts again from the grasp of its object (the hand has let go of it), a failed grasp from itself.
    Since each step is still decoded against what the robot sees, the model (now where the evidence puts
    the support) is where the decoded step fails and learning moves it. A step deployed
-   ``max_attempts`` times without success ends the job.
+   ``max_attempts`` times without success ends the job. With ``pipeline.replan_mode = "reperceive"`` (the
+   baseline) a failed place's support and object are believed anew from the new look alone; the
+   ``robot`` mode re-plans a task as ``belief`` does (learning on the robot is for single grasps).
 
 A job's status names the step it is on (``step``, from 1) and every step's (``steps``:
 :class:`common.records.StepStatus`); each change is a ``step`` event. A task job interrupted by a restart
@@ -66,6 +68,7 @@ from avatar_station.task_plan import (
     task_steps,
     task_world,
 )
+from common import frames
 from common.messages import JobRequest
 from common.records import LearningUpdate, StepEvent, StepStatus
 from common.scene import OBJECTS, PADS, body_spec
@@ -189,7 +192,7 @@ class TaskRun:
     def _perceive(self) -> _Model:
         """Perceive every body of the task; the priors, stored (``task-beliefs-0``), and the model."""
         hand = self.robot_hand()
-        seen = {b: self.p.robot.perceive(b) for b in self.bodies}
+        seen = {b: self._perceive_body(b) for b in self.bodies}
         seed = self.job.request.task.seed
         beliefs = {
             b: prior_belief(s.pose, s.position_std, s.yaw_std, [seed, i], self.p.replan.particles)
@@ -235,7 +238,7 @@ class TaskRun:
         settings = TaskLearning(
             learning,
             uncertainty=PerceptionUncertainty(position=std),
-            max_steps=task.max_updates,
+            max_steps=min(task.max_updates, self.p.settings.task_step_max_updates),
             check_margin=True,
             progress=self._progress,
         )
@@ -357,7 +360,13 @@ class TaskRun:
         self.looks += 1
         for b in self.bodies:
             if b != skip:
-                model.seen[b] = self.p.robot.perceive(b)
+                model.seen[b] = self._perceive_body(b)
+
+    def _perceive_body(self, name: str) -> Perception:
+        """The robot's perception of ``name``; a cube's pose is put upright (:func:`upright`)."""
+        seen = self.p.robot.perceive(name)
+        pose = upright(name, seen.pose)
+        return Perception(pose, seen.position_std, seen.yaw_std, seen.correlation)
 
     def _look_again(self, model: _Model, k: int) -> float:
         """After step ``k`` succeeded (module docstring, step 4); how far the look moved any body of the
@@ -419,10 +428,15 @@ class TaskRun:
         model.held = None
         self._look(model, None)
         evidence: dict[str, Any]
-        if s.kind == "place":
+        if s.kind == "place" and self.p.replan.mode == "reperceive":  # the baseline: a new look only
+            evidence = {"kind": "place", "object": s.obj, "support": s.reference, "mode": "reperceive"}
+            model.resting_on.pop(s.obj, None)
+            restart = self._grasp_of(k)
+            fresh: tuple[str, ...] = (s.obj, s.reference)
+        elif s.kind == "place":
             evidence = self._placement_evidence(model, s)
-            restart = max(i for i in range(k) if self.steps[i].kind == "grasp" and self.steps[i].obj == s.obj)
-            fresh: tuple[str, ...] = () if evidence["rests_on_support"] else (s.obj,)
+            restart = self._grasp_of(k)
+            fresh = () if evidence["rests_on_support"] else (s.obj,)
         else:
             evidence = {"kind": "grasp", "object": s.obj, "perception": _plain(model.seen[s.obj].pose)}
             model.resting_on.pop(s.obj, None)
@@ -442,6 +456,11 @@ class TaskRun:
             evidence,
         )
         return restart
+
+    def _grasp_of(self, k: int) -> int:
+        """The grasp step that picked up what place step ``k`` carries."""
+        obj = self.steps[k].obj
+        return max(i for i in range(k) if self.steps[i].kind == "grasp" and self.steps[i].obj == obj)
 
     def _placement_evidence(self, model: _Model, s: TaskStepPlan) -> dict[str, Any]:
         """What a failed place says about its support (module docstring, step 5): the support's belief
@@ -473,6 +492,7 @@ class TaskRun:
         rng = np.random.default_rng([self.job.request.task.seed, 11, self.looks])
         after, _ = before.reweighted(ll).maybe_resampled(rng, self.p.replan.belief)
         model.beliefs[support] = after
+        model.resting_on.pop(support, None)  # its belief now rests on this evidence, not on what it sits on
         model.resting_on[obj] = support
         out.update(predicted_landing=_plain(landed), after=belief_view(after))
         return out
@@ -532,6 +552,23 @@ class TaskRun:
 
 
 # ---------------------------------------------------------------------------------------------- helpers
+def upright(name: str, pose: Array) -> Array:
+    """``pose`` of body ``name`` as the avatar decodes and simulates against it: a cube rests on any of its
+    faces and looks the same on each, so a cube lying on a side (fallen from a failed place) is the same
+    cube upright, turned to the yaw of one of its horizontal axes; any other body as it is."""
+    spec = body_spec(name)
+    if spec.kind != "cube":
+        return np.asarray(pose, dtype=float).copy()
+    p = np.asarray(pose, dtype=float)
+    r = frames.euler_to_matrix(p[3:6])
+    up = int(np.argmax(np.abs(r[2])))  # the body axis nearest the vertical
+    side = next(i for i in range(3) if i != up)
+    out = p.copy()
+    out[3:5] = 0.0
+    out[5] = float(np.arctan2(r[1, side], r[0, side]))
+    return out
+
+
 def _stacked(resting_on: dict[str, str]) -> list[tuple[str, str]]:
     """``(object, support)`` pairs ordered so that a support's own belief is renewed before what rests on
     it (the tower's cube3 on cube2 after cube2 on cube1)."""

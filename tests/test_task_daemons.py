@@ -99,9 +99,11 @@ def test_a_scripted_tower_is_cut_into_steps_and_deployed_step_by_step(lan_stack:
     deployed = [k for k, status in story if status == "deploying"]
     assert deployed == [1, 2, 3, 4], story  # one step after the other, each once
     assert story.index((4, "deploying")) > story.index((3, "succeeded")) > story.index((2, "succeeded"))
-    # The downlink carried the step while the job ran: the input station saw other steps than the last.
+    # The downlink carried the job's states while it ran, not only its end.
     seen = {v["state"] for v in final["views"]}
     assert "deploying" in seen
+    drawn = httpx.get(f"{lan_stack.avatar_url}/jobs/{job['job_id']}/render", timeout=60)
+    assert drawn.status_code == 409 and "task of several steps" in drawn.text, drawn.text[:300]
 
 
 def test_a_single_grasp_upload_is_unchanged(lan_stack: Stack) -> None:
