@@ -197,3 +197,22 @@ def test_a_driver_restarted_in_a_task_begins_its_world_afresh(link: Any) -> None
     seen = client.perceive("cube2")  # the job context names the task: the new driver begins it again
     assert second.robot.task_bodies == ("cube2", "cube1", "cube3")
     assert seen.pose[2] == pytest.approx(body_spec("cube2").default_pose[2], abs=1e-6)
+
+
+@pytest.mark.parametrize(
+    "rpy", [(math.pi / 2, 0.0, 0.5), (0.0, -math.pi / 2, -2.0), (math.pi, 0.0, 1.0), (0.0, 0.0, 0.3)]
+)
+def test_a_cube_seen_on_a_side_is_the_same_cube_upright(rpy: tuple[float, float, float]) -> None:
+    """A cube fallen on a side is decoded against an upright pose with the same faces (every axis of the
+    upright cube is one of the fallen cube's axes, up to sign); a pad is left as it is."""
+    from avatar_station.task_deploy import upright
+    from common import frames
+
+    pose = np.array([0.3, 0.1, 0.025, *rpy])
+    up = upright("cube3", pose)
+    assert np.array_equal(up[:3], pose[:3]) and up[3] == up[4] == 0.0
+    fallen, standing = frames.euler_to_matrix(pose[3:]), frames.euler_to_matrix(up[3:])
+    dots = np.abs(standing.T @ fallen)
+    assert np.allclose(np.sort(dots, axis=1)[:, -1], 1.0, atol=1e-9), dots
+    tilted_pad = np.array([0.0, -0.3, 0.002, 0.1, 0.0, 0.2])
+    assert np.array_equal(upright("pad", tilted_pad), tilted_pad)
