@@ -27,8 +27,8 @@ from avatar_station.robot_protocol import (
     step_to_plain,
 )
 from avatar_station.task_plan import perceived_poses, plan_task, task_steps
-from common.scripted_operator import scripted_task_demo
 from common.scene import OBJECTS, body_spec
+from common.scripted_operator import scripted_task_demo
 from common.sequence import StepTiming
 from input_station.scenario import wait_until
 from input_station.steps import encode_task
