@@ -27,7 +27,7 @@ import logging
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 import zenoh
@@ -61,6 +61,21 @@ from input_station.store import InputJob, InputStore
 from input_station.uploads import UploadWorker, decode_prepared
 
 log = logging.getLogger(__name__)
+
+
+# What a result does not carry but the final status does (the attempt, its story, the step of a task):
+# kept from the last status held, so the view is the same whether the final status or the result arrives
+# first (both have the final seq; the first one in is kept).
+CARRIED_STATUS_FIELDS: Final = ("attempt", "story", "step", "steps", "step_kind", "step_object")
+
+
+def _carried(held: dict[str, Any] | None, final_state: str) -> dict[str, Any]:
+    """The fields of the last held status that a result's status keeps; a task's step ends in the job's
+    final state."""
+    out = {k: held[k] for k in CARRIED_STATUS_FIELDS if held is not None and held.get(k) is not None}
+    if out.get("step") is not None:
+        out["step_status"] = final_state
+    return out
 
 
 class InputDaemon(Station):
@@ -245,7 +260,8 @@ class InputDaemon(Station):
             self.counters["statuses" if advanced else "stale_statuses"] += 1
 
     def _on_result(self, result: JobResult) -> None:
-        if self.store.get(result.job_id) is None:
+        held = self.store.get(result.job_id)
+        if held is None:
             log.info("ignored a JobResult for job %s, which this station did not send", result.job_id)
             return
         if self.store.mark_acked(result.job_id):
@@ -264,6 +280,7 @@ class InputDaemon(Station):
                 "fingers": result.fingers,
                 "error": result.error,
                 "reason": result.reason,
+                **_carried(held.status, result.state),
             },
         )
         with self._lock:

@@ -79,6 +79,35 @@ def test_the_daemon_counts_stale_statuses_and_keeps_the_newest(tmp_path: Path) -
         daemon.store.close()
 
 
+@pytest.mark.parametrize("order", ["status first", "result first"])
+def test_a_tasks_final_view_names_its_last_step_whichever_of_status_and_result_arrives_first(
+    tmp_path: Path, order: str
+) -> None:
+    """The final status and the result both carry the job's final seq and the first one in is kept: the
+    view must say the same (the attempt, its story, the step of the task, that step ended as the job did)
+    either way. It lost the step when the result came first."""
+    daemon = InputDaemon(InputConfig(store=tmp_path / "input.sqlite"))
+    try:
+        job_id = keys.new_job_id()
+        daemon.store.add(job_id, b"request", {"object_kind": "cube"}, 0.0)
+        steps = {"step": 4, "steps": 4, "step_kind": "place", "step_object": "cube3"}
+        common = {"job_id": job_id, "attempt": 1, **steps}
+        before = JobStatus(seq=8, state="deploying", step_status="deploying", **common)
+        final = JobStatus(seq=9, state="succeeded", step_status="succeeded", **common)
+        result = JobResult(job_id=job_id, seq=9, state="succeeded", success=True)
+        daemon._handle(_sample(keys.job_status(job_id), before))
+        last = [(keys.job_status(job_id), final), (keys.job_result(job_id), result)]
+        for key, message in last if order == "status first" else last[::-1]:
+            daemon._handle(_sample(key, message))
+        job = daemon.store.get(job_id)
+        assert job is not None and job.status is not None and job.status_seq == 9
+        assert {k: job.status.get(k) for k in steps} == steps
+        assert job.status["step_status"] == "succeeded" and job.status["state"] == "succeeded"
+        assert job.status["attempt"] == 1
+    finally:
+        daemon.store.close()
+
+
 def test_a_peer_that_states_a_longer_delay_is_given_that_much_longer_before_it_counts_as_gone(
     tmp_path: Path,
 ) -> None:
