@@ -207,6 +207,23 @@ class LearningUpdate(Record):
     gamma: float
     wall_time: float
 
+    @classmethod
+    def of(cls, report: Any, *, attempt: int, world: str, step: int | None = None) -> LearningUpdate:
+        """The event of a learning loop's update report (``avatar_station.learning.UpdateReport``)."""
+        return cls(
+            attempt=attempt,
+            step=step,
+            world=world,
+            update=report.update,
+            rollout_costs=[float(c) for c in report.rollout_costs],
+            best_cost=float(report.best_cost),
+            mean_cost=float(report.mean_cost),
+            fingers=report.fingers,
+            success=bool(report.success),
+            gamma=float(report.gamma),
+            wall_time=float(report.wall_time),
+        )
+
 
 class Resumed(Record):
     """The event of a job resumed after a restart (``kind = "resumed"``), at the update it had reached."""
