@@ -24,7 +24,8 @@ Served by the input station's HTTP API (:func:`create_router`):
 - ``POST /console/record`` (token): ``{"action": "start" | "stop" | "cancel", "object": ...}``; a stop
   keeps the recording for review. ``POST /console/replay`` (token): plays the kept recording through the
   device stream, so the local model answers it as it did live. ``POST /console/submit`` (token):
-  ``{"task", "learner"}``: encodes the kept recording as a job.
+  ``{"task", "learner"}``: encodes the kept recording as a job (a ``place`` or ``tower`` cut into its steps
+  where the grip changes, 422 with the reason if the recording is not that task).
 """
 
 from __future__ import annotations
@@ -53,12 +54,13 @@ from starlette.concurrency import run_in_threadpool
 
 from common import codec, frames
 from common.messages import JobRequest, TaskSettings
-from common.scene import DEFAULT_HAND_POSE, FINGERS, resolve_object
+from common.scene import DEFAULT_HAND_POSE, FINGERS, OBJECTS, resolve_object
 from common.scripted_operator import Demonstration
 from common.service import bearer_guard
 from common.vocabulary import DEFAULT_TASK, LEARNERS, OBJECT_KINDS, TASKS, ObjectKindName
 from input_station.device import FORCE_KEY, POSE_KEY, DeviceProtocolError, decode_force, encode_pose
 from input_station.recorder import Recording, RecordingError
+from input_station.steps import TaskError, encode_task
 
 log = logging.getLogger(__name__)
 
@@ -451,7 +453,7 @@ def create_router(control: Any, token: str = "") -> APIRouter:
         return {
             "tasks": [{"name": t.name, "label": t.label, "description": t.description} for t in TASKS],
             "default_task": DEFAULT_TASK,
-            "submittable": [t.name for t in TASKS if _submittable(t.name)],
+            "submittable": list(TASKS.names()),
             "learners": [{"name": x.name, "label": x.label} for x in LEARNERS],
             "default_learner": default.learner,
             "objects": list(OBJECT_KINDS.names()),
@@ -528,17 +530,21 @@ def create_router(control: Any, token: str = "") -> APIRouter:
             raise HTTPException(409, "nothing recorded to submit: record a demonstration first")
         if body.task not in TASKS:
             raise HTTPException(422, f"unknown task {body.task!r} (known: {', '.join(TASKS.names())})")
-        if not _submittable(body.task):
-            raise HTTPException(
-                422, f"the {body.task} task is not one this station can send from one demonstration yet"
-            )
         base = getattr(getattr(control, "config", None), "task", None) or TaskSettings()
         fields = {**(kept.task.model_dump() if kept.task else base.model_dump()), **(body.settings or {})}
         if body.learner is not None:
             fields["learner"] = body.learner
         try:
             task = TaskSettings.model_validate(fields)
-            job = control.submit(kept.demo, kept.object_kind, kept.object_pose, task, source="console")
+            if body.task == DEFAULT_TASK:
+                job = control.submit(kept.demo, kept.object_kind, kept.object_pose, task, source="console")
+            else:  # a task of several steps: the recording cut where the grip changes, against the model
+                poses = {name: control.model.pose(name) for name in OBJECTS}
+                n_basis = getattr(getattr(control, "config", None), "n_basis", 50)
+                request = encode_task(kept.demo, poses, task_kind=body.task, task=task, n_basis=n_basis)
+                job = control.submit_request(request, source="console")
+        except TaskError as exc:
+            raise HTTPException(422, f"not a {body.task} task: {exc}") from None
         except ValueError as exc:
             raise HTTPException(422, f"could not submit: {exc}") from None
         return {
@@ -660,14 +666,6 @@ def create_router(control: Any, token: str = "") -> APIRouter:
                 device.attach(None)
 
     return router
-
-
-def _submittable(task: str) -> bool:
-    """Whether a job of ``task`` can be sent from one recorded demonstration: ``grasp`` always; another
-    task once the wire can name it (``JobRequest.task_kind``) and it is one step."""
-    if task == DEFAULT_TASK:
-        return True
-    return "task_kind" in JobRequest.model_fields and len(getattr(TASKS[task], "steps", ())) <= 1
 
 
 class _Fallback:

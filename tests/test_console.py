@@ -30,12 +30,14 @@ import numpy as np
 import pytest
 
 from common.scene import GRASP_CLEARANCE
+from common.scripted_operator import scripted_task_demo
 from common.vocabulary import TASKS
 from common.zenoh_config import ZenohSettings, free_loopback_endpoint
 from input_station.config import InputConfig, InputHttp
 from input_station.console import THREE_DIR, VENDOR
 from input_station.daemon import InputDaemon
 from input_station.device import DeviceClient
+from input_station.recorder import Recording
 from input_station.scenario import RunOptions, Stack
 from tests.browser import Browser, find_chromium
 
@@ -174,6 +176,37 @@ def test_recording_routes_need_the_token_and_say_what_is_wrong(station: tuple[In
     r = httpx.post(f"{url}/console/submit", json={"task": "grasp"}, headers=AUTH)
     assert r.status_code == 409 and "record a demonstration first" in r.json()["detail"]
     assert httpx.get(f"{url}/console/plan/no-such-job").status_code == 404
+
+
+def test_a_kept_recording_is_submitted_as_the_task_chosen_or_refused_with_the_reason(
+    station: tuple[InputDaemon, str],
+) -> None:
+    """The task chosen at submit: a recorded tower is cut into its four steps where the grip changes and
+    sent as one job; a recorded single grasp submitted as a tower is refused with the reason."""
+    daemon, url = station
+    tasks = httpx.get(f"{url}/console/tasks").json()
+    assert set(tasks["submittable"]) == set(TASKS.names())
+    console = daemon.console
+    assert console is not None
+    tower = scripted_task_demo("tower")
+    console.kept = Recording(tower.demo, "cube", np.zeros(6), None, tower.demo.times.size)
+    r = httpx.post(f"{url}/console/submit", json={"task": "tower"}, headers=AUTH)
+    assert r.status_code == 201, r.text
+    job = daemon.store.get(r.json()["job_id"])
+    assert job is not None and job.meta["task_kind"] == "tower" and job.meta["source"] == "console"
+    assert [(s["kind"], s["reference"]) for s in job.meta["steps"]] == [
+        ("grasp", "cube2"),
+        ("place", "cube1"),
+        ("grasp", "cube3"),
+        ("place", "cube2"),
+    ]
+    grasp = scripted_task_demo("grasp", target="box")
+    console.kept = Recording(grasp.demo, "box", np.asarray(grasp.poses["box"]), None, grasp.demo.times.size)
+    r = httpx.post(f"{url}/console/submit", json={"task": "tower"}, headers=AUTH)
+    assert r.status_code == 422 and "not a tower task" in r.json()["detail"], r.text
+    r = httpx.post(f"{url}/console/submit", json={"task": "grasp"}, headers=AUTH)
+    assert r.status_code == 201, r.text
+    assert daemon.store.get(r.json()["job_id"]).meta["task_kind"] in (None, "grasp")  # type: ignore[union-attr]
 
 
 def test_the_device_socket_refuses_a_wrong_token(station: tuple[InputDaemon, str]) -> None:
