@@ -91,6 +91,17 @@ def test_malformed_uplink_messages_are_rejected_with_a_reason_and_the_next_job_s
     probe = Transport(ZenohSettings(mode="client", connect=[lan_stack.layout.input_endpoint]))
     try:
         probe.subscribe(keys.JOBS_DOWN)
+        # The relay's session drops a put for which it knows no subscriber, and it learns of the probe's
+        # only as the declaration spreads: a rejection a millisecond later was lost on a loaded machine.
+        # A heartbeat from the avatar, heard through the relay on a subscriber declared after the first,
+        # proves the relay knows both.
+        probe.subscribe(keys.HEARTBEATS_DOWN)
+        deadline = time.monotonic() + 60
+        while True:
+            item = probe.inbox.get(timeout=max(deadline - time.monotonic(), 0.1))
+            if item is not None and item.key.startswith("mmt/down/heartbeat/"):
+                break
+            assert time.monotonic() < deadline, "no heartbeat from the avatar through the relay"
         bad = _bad_payloads()
         for _reason, (job_id, payload) in bad.items():
             pub = probe.publisher(keys.job_request(job_id))
@@ -108,6 +119,8 @@ def test_malformed_uplink_messages_are_rejected_with_a_reason_and_the_next_job_s
                 break
             if item is None:
                 break
+            if not item.key.startswith("mmt/down/jobs/"):
+                continue  # a heartbeat
             got = codec.decode(item.payload, expect=(JobStatus, JobResult))
             if got.job_id in ids and got.state == "rejected":
                 if isinstance(got, JobResult):
@@ -115,7 +128,8 @@ def test_malformed_uplink_messages_are_rejected_with_a_reason_and_the_next_job_s
                 else:
                     rejected[got.job_id] = got.error or ""
                     codes[got.job_id] = got.reason
-        assert set(rejected) == set(ids), "every bad message is reported on the downlink"
+        missing = {ids[j]: (j in rejected, j in result_codes) for j in ids if j not in rejected}
+        assert not missing, f"every bad message is reported on the downlink (status, result): {missing}"
         assert codes == ids and result_codes == ids, "... with its machine-readable reason, status and result"
         for job_id, reason in ids.items():
             assert rejected[job_id].startswith(reason), (reason, rejected[job_id])
