@@ -384,8 +384,9 @@ class GraspLearning:
     goal_yaw_std: float = 0.0
     shape_std: float = 0.01
     shape_angle_std: float = 0.01
-    action_std: float = 0.005
+    action_std: float = 0.01
     action_angle_std: float = 0.02
+    action_time_constant: float = 0.1
     control_cost: float = 1e-8
     h: float = 10.0
     bound_sigmas: float = 3.0
@@ -405,6 +406,7 @@ class GraspLearning:
             "shape_angle_std",
             "action_std",
             "action_angle_std",
+            "action_time_constant",
         ):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
@@ -434,8 +436,8 @@ class GraspLearning:
     ) -> GraspLearning:
         """The learning a job's wire settings ask for (:data:`TASK_FIELDS`), with the avatar's own
         ``world``, ``learn_goal`` and ``max_updates`` where given (re-planning after a failed deployment).
-        Goal learning is asked of a learner only if it can learn the goal (eNAC explores actions, not
-        the goal: it learns the shape only); the other settings keep these defaults."""
+        Goal learning is asked of a learner only if it can learn the goal (every registered learner can;
+        eNAC learns it from its action noise); the other settings keep these defaults."""
         values: dict[str, Any] = {ours: getattr(task, wire) for wire, ours in TASK_FIELDS.items()}
         overrides = {"world": world, "learn_goal": learn_goal, "max_updates": max_updates}
         values.update({k: v for k, v in overrides.items() if v is not None})
@@ -453,6 +455,7 @@ class GraspLearning:
             learn_goal=self.learn_goal,
             goal_std=(self.goal_std, self.goal_std, self.goal_z_std, 0.0, 0.0, self.goal_yaw_std),
             action_std=(self.action_std,) * 3 + (self.action_angle_std,) * 3,
+            action_time_constant=self.action_time_constant,
         )
         return LoopSettings(
             learner=self.learner,

@@ -193,7 +193,7 @@ class Exploration(StrEnum):
     PARAMETERS = "parameters"
     """``θ + ε`` (and ``g + ε^g`` when learning the goal): the policy's weights are perturbed."""
     ACTIONS = "actions"
-    """The mean trajectory plus independent noise at every step: the weights are not perturbed."""
+    """The mean trajectory plus noise at every step (coloured in time): the weights are not perturbed."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -250,7 +250,6 @@ LEARNERS: Final[Registry[Learner]] = Registry(
             module="avatar_station.learning.enac",
             color="#9467bd",
             explores=Exploration.ACTIONS,
-            learns_goal=False,
             min_rollouts=2,
             description="eNAC: episodic natural actor-critic, action-space exploration (Peters 2008)",
         ),

@@ -213,9 +213,15 @@ def test_learning_settings_map_to_the_loop_and_refuse_nonsense() -> None:
     assert s.exploration.learn_goal and s.exploration.goal_std == (0.02, 0.02, 0.005, 0.0, 0.0, 0.0)
     assert s.exploration.shape_std == (0.01, 0.01, 0.01, 0.02, 0.02, 0.02)
     assert GraspLearning(learner="enac", learn_goal=False).loop_settings().learner == "enac"
-    with pytest.raises(ValueError, match="eNAC"):
-        GraspLearning(learner="enac")  # eNAC explores actions, not the goal
-    for bad in ({"world": "dream"}, {"goal_std": -0.01}, {"max_updates": -1}, {"learner": "sgd"}):
+    enac = GraspLearning(learner="enac").loop_settings().exploration  # eNAC learns the goal too
+    assert enac.learn_goal and enac.action_time_constant == 0.1 and enac.action_std[:3] == (0.01,) * 3
+    for bad in (
+        {"world": "dream"},
+        {"goal_std": -0.01},
+        {"action_time_constant": -1.0},
+        {"max_updates": -1},
+        {"learner": "sgd"},
+    ):
         with pytest.raises(ValueError):
             GraspLearning(**bad)  # type: ignore[arg-type]
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from avatar_station.learning import (
+    ActionNoise,
     ExplorationSettings,
     GoalBounds,
     Policy,
@@ -112,10 +113,52 @@ def test_action_noise_is_independent_per_step_with_the_stated_std(basis: PolicyB
     ex = ExplorationSettings(shape_mask=(True, True, True, False, False, False))
     ro = sample_actions(policy, mu, 3000, ex.action_std_vector(), 0.5, np.random.default_rng(2))
     noise = ro.trajectories - mu[None]
-    np.testing.assert_allclose(noise[..., :3].std(), 0.005 * np.sqrt(0.5), rtol=0.02)
+    np.testing.assert_allclose(noise[..., :3].std(), 0.01 * np.sqrt(0.5), rtol=0.02)
     assert np.all(noise[..., 3:] == 0.0)
     lag1 = np.mean(noise[:, 1:, 0] * noise[:, :-1, 0]) / noise[..., 0].var()
     assert abs(lag1) < 0.02  # white: no correlation between successive steps
+
+
+def test_coloured_action_noise_has_the_stated_std_starts_at_rest_and_whitens_back(
+    basis: PolicyBasis,
+) -> None:
+    """``τ = 0.1 s``: the noise is smooth (successive steps correlated by ≈ 1), starts near zero, reaches
+    the stated standard deviation within a few ``τ``, and ``whiten`` recovers the white draws exactly."""
+    policy = Policy.from_dmp(basis.dmp)
+    mu = basis.mean_trajectory(policy)
+    ex = ExplorationSettings(shape_mask=(True, True, True, False, False, False))
+    noise_model = ActionNoise(basis.dt, ex.action_time_constant)
+    ro = sample_actions(policy, mu, 3000, ex.action_std_vector(), 1.0, np.random.default_rng(2), noise_model)
+    noise = ro.trajectories - mu[None]
+    std = noise[..., 0].std(axis=0)
+    assert std[0] < 0.1 * 0.01  # at rest at the start: no jump away from the hand
+    np.testing.assert_allclose(std[60:].mean(), 0.01, rtol=0.03)  # 0.6 s = 6 τ in: stationary
+    late = noise[:, 60:, 0]
+    lag1 = np.mean(late[:, 1:] * late[:, :-1]) / late.var()
+    assert lag1 > 0.98  # smooth: consecutive 10 ms steps nearly equal
+    assert ro.action_time_constant == 0.1 and np.all(ro.goal_std == 0.0)
+    white = noise_model.whiten(noise[..., :3] / 0.01, axis=1)
+    again = np.random.default_rng(2).standard_normal(noise.shape)[..., :3]
+    np.testing.assert_allclose(white, again, atol=1e-9)
+    # The same generator state gives the same draws whatever the colour (τ = 0: the white draws).
+    plain = sample_actions(policy, mu, 3, ex.action_std_vector(), 1.0, np.random.default_rng(2))
+    np.testing.assert_allclose((plain.trajectories - mu[None])[..., :3], 0.01 * again[:3], atol=1e-15)
+
+
+def test_action_noise_marks_the_goal_dimensions_eNAC_learns(basis: PolicyBasis) -> None:
+    policy = Policy.from_dmp(basis.dmp)
+    mu = basis.mean_trajectory(policy)
+    ex = ExplorationSettings(learn_goal=True, goal_std=(0.04, 0.04, 0.01, 0.0, 0.0, 0.0))
+    mask = ex.action_goal_mask()
+    np.testing.assert_array_equal(mask, [True, True, True, False, False, False])
+    ro = sample_actions(policy, mu, 4, ex.action_std_vector(), 0.25, np.random.default_rng(0), goal_mask=mask)
+    np.testing.assert_allclose(ro.goal_std[:, :3], 0.5 * 0.01)
+    assert np.all(ro.goal_std[:, 3:] == 0.0)
+    assert not ExplorationSettings().action_goal_mask().any()  # no goal learning, no goal dimensions
+    with pytest.raises(ValueError, match="action_time_constant"):
+        ExplorationSettings(action_time_constant=-0.1)
+    with pytest.raises(ValueError, match="time step"):
+        ActionNoise(0.0, 0.1)
 
 
 def test_bad_exploration_settings_raise() -> None:

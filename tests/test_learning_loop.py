@@ -127,6 +127,7 @@ def _strip_wall(state: dict[str, Any]) -> dict[str, Any]:
         ("pibb", ExplorationSettings(learn_goal=True)),
         ("power", ExplorationSettings(learn_goal=True, shape_mask=(True, True, True, False, False, True))),
         ("enac", ExplorationSettings()),
+        ("enac", ExplorationSettings(learn_goal=True)),
     ],
 )
 def test_resumed_loop_is_bit_identical_to_an_uninterrupted_one(
@@ -260,8 +261,9 @@ def test_settings_validation() -> None:
         LoopSettings(learner="sgd")
     with pytest.raises(ValueError, match="takes PowerSettings"):
         LoopSettings(learner="power", learner_settings=Pi2Settings())
-    with pytest.raises(ValueError, match="shape only"):
-        LoopSettings(learner="enac", exploration=ExplorationSettings(learn_goal=True))
+    assert LoopSettings(
+        learner="enac", exploration=ExplorationSettings(learn_goal=True)
+    ).exploration.learn_goal
     with pytest.raises(ValueError, match="n_rollouts"):
         LoopSettings(n_rollouts=0)
     with pytest.raises(ValueError, match="control_cost"):

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from avatar_station.learning import (
+    ActionNoise,
     Costs,
     EnacSettings,
     ExplorationSettings,
@@ -23,6 +24,7 @@ from avatar_station.learning import (
     cost_weights,
     enac_gradient,
     enac_update,
+    goal_response,
     pi2_update,
     pibb_update,
     power_returns,
@@ -247,11 +249,15 @@ def test_power_rejects_negative_nonfinite_and_zero_returns(basis: PolicyBasis) -
 
 
 # ---------------------------------------------------------------------- eNAC
-def _enac_problem(basis: PolicyBasis, n: int, seed: int) -> tuple[Policy, RollOuts, np.ndarray]:
+def _enac_problem(
+    basis: PolicyBasis, n: int, seed: int, tau: float = 0.0, goal: bool = False
+) -> tuple[Policy, RollOuts, np.ndarray]:
     policy = Policy.from_dmp(basis.dmp)
     mu = basis.mean_trajectory(policy)
     std = np.array([0.004, 0.002, 0.003, 0.0, 0.0, 0.0])
-    ro = sample_actions(policy, mu, n, std, 1.0, np.random.default_rng(seed))
+    noise = ActionNoise(basis.dt, tau) if tau > 0 else None
+    mask = np.array([True, True, False, False, False, False]) if goal else None
+    ro = sample_actions(policy, mu, n, std, 1.0, np.random.default_rng(seed), noise, mask)
     return policy, ro, mu
 
 
@@ -260,7 +266,8 @@ def test_enac_regression_matches_least_squares_with_baseline_and_ridge(basis: Po
     rng = np.random.default_rng(1)
     costs = Costs(np.zeros((9, basis.n_steps)), rng.uniform(0, 3, 9), R_WEIGHT)
     settings = EnacSettings(ridge=0.3)
-    w, b = enac_gradient(policy, ro, costs, basis, settings)
+    w, w_goal, b = enac_gradient(policy, ro, costs, basis, settings)
+    assert np.all(w_goal == 0.0)  # no goal learning marked: the goal is not in the regression
 
     eps = ro.trajectories - basis.mean_trajectory(policy)
     psi = np.zeros((9, 6 * basis.n_basis))
@@ -289,7 +296,7 @@ def test_enac_with_many_rollouts_estimates_the_natural_gradient(basis: PolicyBas
     v = mu[mid, :3] + np.array([0.01, -0.02, 0.015])
     err = ro.trajectories[:, mid, :3] - v
     costs = Costs(np.zeros((ro.count, basis.n_steps)), np.sum(err**2, axis=1), 0.0)
-    w, _ = enac_gradient(policy, ro, costs, basis, EnacSettings(ridge=1e-9))
+    w = enac_gradient(policy, ro, costs, basis, EnacSettings(ridge=1e-9)).weights
     g = basis.response
     for d in range(3):
         fisher = g.T @ g / ro.action_std[0, d] ** 2
@@ -298,6 +305,60 @@ def test_enac_with_many_rollouts_estimates_the_natural_gradient(basis: PolicyBas
         assert fw @ grad / np.linalg.norm(fw) / np.linalg.norm(grad) > 0.85, d
         assert np.linalg.norm(fw - grad) < 0.5 * np.linalg.norm(grad), d
     assert np.all(w[3:] == 0.0)
+
+
+def test_enac_with_coloured_noise_and_the_goal_matches_the_dense_likelihood_gradient(
+    basis: PolicyBasis,
+) -> None:
+    """Coloured noise (``τ = 0.1 s``) and goal learning in x and y: the features are the score of the
+    dense Gaussian ``N(μ, σ² F Fᵀ)`` over the whole trajectory, ``Jᵀ (σ² F Fᵀ)⁻¹ ε``, with ``F`` built
+    from the filter's impulse response and ``J = [G, ∂μ/∂g]`` by finite differences of the roll-out."""
+    policy, ro, mu = _enac_problem(basis, 9, 3, tau=0.1, goal=True)
+    costs = Costs(np.zeros((9, basis.n_steps)), np.random.default_rng(4).uniform(0, 3, 9), 0.0)
+    w, w_goal, b = enac_gradient(policy, ro, costs, basis, EnacSettings(ridge=0.2))
+
+    n, k = basis.n_steps, basis.n_basis
+    noise = ActionNoise(basis.dt, 0.1)
+    impulse = noise.colour(np.eye(n)[:, 0])
+    f = np.array([[impulse[i - j] if i >= j else 0.0 for j in range(n)] for i in range(n)])
+    prec = np.linalg.inv(f @ f.T)
+    h = np.zeros((n, 6))
+    for d in range(6):
+        g = policy.goal.copy()
+        g[d] += 0.003
+        h[:, d] = (basis.trajectories(policy.weights[None], g[None])[0, :, d] - mu[:, d]) / 0.003
+    np.testing.assert_allclose(goal_response(policy, basis), h, rtol=1e-6, atol=1e-9)
+    eps = ro.trajectories - mu
+    rows = []
+    for i in range(9):
+        feats = [np.zeros(k) for _ in range(6)]
+        goal_feats = []
+        for d in range(3):
+            feats[d] = basis.response.T @ prec @ eps[i, :, d] / ro.action_std[i, d] ** 2
+        for d in range(2):  # the goal dimensions marked
+            goal_feats.append(h[:, d] @ prec @ eps[i, :, d] / ro.action_std[i, d] ** 2)
+        rows.append(np.concatenate([*feats, goal_feats]))
+    psi = np.array(rows)
+    ret = -costs.terminal
+    pc = psi - psi.mean(axis=0)
+    lam = 0.2 * np.trace(pc @ pc.T) / 9
+    m = psi.shape[1]
+    a = np.block([[psi, np.ones((9, 1))], [np.sqrt(lam) * np.eye(m), np.zeros((m, 1))]])
+    sol = np.linalg.lstsq(a, np.concatenate([ret, np.zeros(m)]), rcond=None)[0]
+    got = np.concatenate([w.ravel(), w_goal[:2]])
+    np.testing.assert_allclose(got, sol[:-1], rtol=1e-5, atol=1e-9 * np.abs(sol[:-1]).max())
+    assert b == pytest.approx(sol[-1], rel=1e-6)
+    assert np.all(w_goal[2:] == 0.0)
+
+
+def test_enac_step_with_the_goal_moves_the_mean_by_step_sigma_at_most(basis: PolicyBasis) -> None:
+    policy, ro, mu = _enac_problem(basis, 9, 6, tau=0.1, goal=True)
+    costs = Costs(np.zeros((9, basis.n_steps)), np.random.default_rng(2).uniform(0, 1, 9), 0.0)
+    new = enac_update(policy, ro, costs, basis, EnacSettings(step=2.0))
+    moved = np.abs(basis.mean_trajectory(new) - mu).max(axis=0)
+    assert (moved[:3] / ro.action_std[0, :3]).max() == pytest.approx(2.0, rel=1e-6)
+    assert np.all(new.goal[:2] != policy.goal[:2])  # the goal is learned where marked …
+    np.testing.assert_array_equal(new.goal[2:], policy.goal[2:])  # … and nowhere else
 
 
 def test_enac_step_moves_the_mean_trajectory_by_step_sigma_at_most(basis: PolicyBasis) -> None:

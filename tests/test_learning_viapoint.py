@@ -49,13 +49,31 @@ def test_pibb_lowers_the_cost(problem: Problem) -> None:
         assert c[30] <= 0.2 * c[0], (seed, c[30] / c[0])  # measured 0.029–0.063 over 10 seeds
 
 
-def test_enac_lowers_the_cost(problem: Problem) -> None:
-    """eNAC lowers the cost too. How it compares with PI² (the paper finds it the slowest) is a finding
-    to measure, not a contract: ``python -m avatar_station.learning.benchmark`` prints it."""
+def test_enac_cuts_the_cost_by_90_percent_within_30_updates(problem: Problem) -> None:
+    """eNAC learns, with its default exploration (1 cm action noise coloured over 0.1 s, steps of 2 σ):
+    measured 0.030–0.059 of the initial cost after 30 updates over seeds 0–9. With independent noise at
+    every step and 4 σ steps (before) it was 0.056–0.525, median 0.156. How it compares with PI² (the
+    paper finds it the slowest) is a finding to measure, not a contract:
+    ``python -m avatar_station.learning.benchmark`` prints it."""
     dmp, task = problem
-    for seed in SEEDS:
+    for seed in range(5):
         c = _curve(dmp, task, LoopSettings(learner="enac"), seed, 30)
-        assert c[30] < 0.8 * c[0], (seed, c[30] / c[0])  # measured median 0.25 (0.06–0.53), 10 seeds
+        assert c[30] <= 0.1 * c[0], (seed, c[30] / c[0])
+
+
+def test_enac_learns_the_goal_to_reach_a_target_off_the_demo_goal(problem: Problem) -> None:
+    """eNAC's action noise moves the executed end pose, so with goal learning its regression learns the
+    goal (shape alone cannot move the end: see the test below). Measured: 3–37 updates over seeds 0–4."""
+    dmp, _ = problem
+    offset = np.array([0.03, -0.02, -0.03])
+    bounds = GoalBounds(dmp.goal - np.array([0.06, 0.06, 0.06, 0, 0, 0]), dmp.goal + 0.06)
+    task = _end_target_task(dmp, offset, bounds)
+    settings = LoopSettings(learner="enac", exploration=ExplorationSettings(learn_goal=True))
+    for seed in SEEDS:
+        result = LearningLoop(dmp, task, settings, seed=seed).run(max_steps=61)
+        assert result.succeeded, seed  # within 5 mm of the target
+        np.testing.assert_allclose(result.policy.goal[:3] - dmp.goal[:3], offset, atol=0.007)
+        assert bounds.contains(result.policy.goal)
 
 
 def _end_target_task(dmp: Dmp, offset: np.ndarray, bounds: GoalBounds | None) -> ViaPointTask:

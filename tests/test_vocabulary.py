@@ -127,7 +127,7 @@ def test_a_registered_learner_learns_in_the_loop_with_its_capabilities(greedy: L
         costs = [h.mean_cost for h in result.history]
         assert costs[-1] < 0.5 * costs[0], "the greedy learner must reduce the via-point cost"
         # Its capabilities are read from its entry: it cannot learn the goal, so a job asking for goal
-        # learning with it learns the shape only (as eNAC does), and the loop refuses goal learning.
+        # learning with it learns the shape only, and the loop refuses goal learning.
         settings = GraspLearning.from_task(TaskSettings(learner="greedy"), world="true", max_updates=5)
         loop_settings = settings.loop_settings()
         assert loop_settings.learner == "greedy" and not loop_settings.exploration.learn_goal
@@ -142,11 +142,11 @@ def test_a_registered_learner_learns_in_the_loop_with_its_capabilities(greedy: L
 
 def test_learner_capabilities_replace_name_checks() -> None:
     enac = LEARNERS["enac"]
-    assert enac.explores is Exploration.ACTIONS and not enac.learns_goal and enac.min_rollouts == 2
+    assert enac.explores is Exploration.ACTIONS and enac.learns_goal and enac.min_rollouts == 2
     assert all(LEARNERS[n].explores is Exploration.PARAMETERS for n in ("pi2", "pibb", "power"))
     with pytest.raises(ValueError, match="eNAC needs at least 2 roll-outs"):
         LoopSettings(learner="enac", n_rollouts=1)
-    assert GraspLearning.from_task(TaskSettings(learner="enac")).learn_goal is False
+    assert GraspLearning.from_task(TaskSettings(learner="enac")).learn_goal is True
     assert GraspLearning.from_task(TaskSettings(learner="power")).learn_goal is True
 
 

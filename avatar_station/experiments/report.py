@@ -648,8 +648,8 @@ def _header(rows: Sequence[Row], meta: Mapping[str, Any]) -> list[str]:
         f"learning curves of {size.get('curve_updates', '?')} updates, seeds: {size.get('curve_seeds', '?')}."
         f"{skip}{grid}",
         "- Learning: the paper's loop (7 roll-outs + 2 reused per update) in the true world (the paper's "
-        "evaluation mode); PI², PI^BB and PoWER learn shape and goal (goal exploration 4 cm unless varied), "
-        "eNAC the shape only (it explores actions).",
+        "evaluation mode); every learner learns shape and goal (goal exploration 4 cm unless varied for "
+        "PI², PI^BB and PoWER; eNAC explores the end pose with its action noise, 1 cm coloured over 0.1 s).",
         f"- Wall time of the sweep: {float(meta.get('elapsed', 0.0)) / 60:.1f} min with "
         f"{meta.get('workers', '?')} farm worker processes on {meta.get('cores', '?')} cores (shared with "
         f"other work); MuJoCo {meta.get('mujoco', '?')}.",

@@ -28,8 +28,9 @@ what it can learn), :mod:`.task` (what the loop calls), :mod:`.loop` (the learni
 state, and the registry's learners resolved to their modules), :mod:`.viapoint` (a cheap analytic task).
 """
 
-from avatar_station.learning.enac import EnacSettings, enac_gradient, enac_update
+from avatar_station.learning.enac import EnacGradient, EnacSettings, enac_gradient, enac_update, goal_response
 from avatar_station.learning.exploration import (
+    ActionNoise,
     ExplorationSettings,
     decay,
     peak_deviation_std,
@@ -59,7 +60,9 @@ from avatar_station.learning.rollouts import Costs, RollOuts, cost_weights, tota
 from avatar_station.learning.task import GoalBounds, Task, TaskResult
 
 __all__ = [
+    "ActionNoise",
     "Costs",
+    "EnacGradient",
     "EnacSettings",
     "ExplorationSettings",
     "GoalBounds",
@@ -80,6 +83,7 @@ __all__ = [
     "decay",
     "enac_gradient",
     "enac_update",
+    "goal_response",
     "learner_implementation",
     "learner_update",
     "peak_deviation_std",

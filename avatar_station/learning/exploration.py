@@ -13,8 +13,11 @@ the deviation is further multiplied by that dimension's ``k_d = (g − y0)_d / (
 
 Goal exploration ``goal_std`` is in metres (x, y, z) and radians (roll, pitch, yaw; default 0, so only the
 position is explored), used only when ``learn_goal`` is on. Sampled goals are clipped to the task's goal
-bounds, and their ``ε^g`` is what was actually executed. eNAC explores in action space instead: per-step
-noise of standard deviation ``action_std`` (metres/radians) added to the mean trajectory.
+bounds, and their ``ε^g`` is what was actually executed. eNAC explores in action space instead: noise of
+standard deviation ``action_std`` (metres/radians) added to the mean trajectory at every step, coloured in
+time (:class:`ActionNoise`, time constant ``action_time_constant``): independent noise at every 10 ms step
+is what a tracking arm filters away and what the safety envelope's acceleration limit forbids, so it
+carries no signal the cost can see (docs/algorithms.md#exploration).
 
 Decay (the paper's linear schedule): ``γ_i = max((U_max − i)/U_max, floor)``, floor 0.1. ``γ`` scales the
 **variance** (``Σ_i = γ_i Σ_init``), so every standard deviation here is multiplied by ``√γ_i``.
@@ -27,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.signal import lfilter
 
 from avatar_station.learning.policy import Policy
 from avatar_station.learning.rollouts import RollOuts
@@ -44,7 +48,9 @@ class ExplorationSettings:
     """Initial exploration levels (at ``γ = 1``) and which dimensions explore.
 
     Defaults: shape 2 cm / 0.1 rad peak deviation; goal 4 cm in x, y, z (the paper's 0.04) and none in the
-    angles; eNAC action noise 5 mm / 0.02 rad per step; all dimensions explored; decay floor 0.1.
+    angles; eNAC action noise 1 cm / 0.02 rad (the paper's 0.01 read as metres), coloured with a 0.1 s
+    time constant (``action_time_constant``, seconds; 0: independent at every step); all dimensions
+    explored; decay floor 0.1.
     """
 
     shape_std: Vec6 = (0.02, 0.02, 0.02, 0.1, 0.1, 0.1)
@@ -52,7 +58,8 @@ class ExplorationSettings:
     learn_goal: bool = False
     goal_std: Vec6 = (0.04, 0.04, 0.04, 0.0, 0.0, 0.0)
     goal_mask: Mask6 = ALL_DIMS
-    action_std: Vec6 = (0.005, 0.005, 0.005, 0.02, 0.02, 0.02)
+    action_std: Vec6 = (0.01, 0.01, 0.01, 0.02, 0.02, 0.02)
+    action_time_constant: float = 0.1
     decay_floor: float = 0.1
 
     def __post_init__(self) -> None:
@@ -68,6 +75,9 @@ class ExplorationSettings:
             object.__setattr__(self, name, tuple(bool(x) for x in m))
         if not isinstance(self.learn_goal, bool | np.bool_):
             raise ValueError(f"learn_goal must be a boolean, got {self.learn_goal!r}")
+        tau = self.action_time_constant
+        if not (isinstance(tau, int | float) and math.isfinite(tau) and tau >= 0):
+            raise ValueError(f"action_time_constant must be a non-negative number of seconds, got {tau!r}")
         if not (math.isfinite(self.decay_floor) and 0 < self.decay_floor <= 1):
             raise ValueError(f"decay_floor must be in (0, 1], got {self.decay_floor!r}")
 
@@ -80,6 +90,60 @@ class ExplorationSettings:
     def action_std_vector(self) -> Array:
         """eNAC's per-step action noise, masked like the shape, ``(6,)``."""
         return np.asarray(self.action_std) * np.asarray(self.shape_mask, dtype=float)
+
+    def action_goal_mask(self) -> NDArray[np.bool_]:
+        """The goal dimensions eNAC learns from its action noise: those goal learning explores, ``(6,)``."""
+        return (self.goal_std_vector() > 0) & (self.action_std_vector() > 0)
+
+
+@dataclass(frozen=True)
+class ActionNoise:
+    """eNAC's action noise in time: white noise through two first-order low-passes (time constant ``τ``,
+    ``ρ = exp(−dt/τ)``), started at rest at ``t = 0`` and scaled to unit stationary variance::
+
+        ε_t = c w_t + 2ρ ε_{t−1} − ρ² ε_{t−2},   w_t ~ N(0, 1),   c = √((1 − ρ²)³ / (1 + ρ²))
+
+    i.e. ``ε = F w`` with ``F`` lower-triangular (impulse response ``c (n+1) ρⁿ``). The roll-out's noise
+    is then Gaussian with covariance ``σ² F Fᵀ``, whose inverse is exact and banded: :meth:`whiten`
+    applies ``F⁻¹`` (``w_t = (ε_t − 2ρ ε_{t−1} + ρ² ε_{t−2}) / c``), which is what eNAC's compatible
+    features need, ``ψ = (F⁻¹ J)ᵀ F⁻¹ ε / σ²``. Its standard deviation rises from ``c`` at ``t = 0`` to 1
+    within a few ``τ`` (no jump at the start), and its acceleration is of order ``σ/τ²`` instead of
+    ``σ/dt²``. ``τ = 0`` is independent noise at every step (``F = I``).
+    """
+
+    dt: float
+    time_constant: float
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"action noise needs a positive time step, got {self.dt!r}")
+        tau = self.time_constant
+        if not (math.isfinite(tau) and tau >= 0):
+            raise ValueError(f"action_time_constant must be a non-negative number of seconds, got {tau!r}")
+
+    @property
+    def rho(self) -> float:
+        return 0.0 if self.time_constant == 0 else math.exp(-self.dt / self.time_constant)
+
+    @property
+    def gain(self) -> float:
+        r2 = self.rho**2
+        return math.sqrt((1.0 - r2) ** 3 / (1.0 + r2))
+
+    def colour(self, white: ArrayLike, axis: int = 0) -> Array:
+        """``F w`` along ``axis`` (time)."""
+        rho = self.rho
+        if rho == 0.0:
+            return np.array(white, dtype=float)
+        return lfilter([self.gain], [1.0, -2.0 * rho, rho * rho], np.asarray(white, dtype=float), axis=axis)
+
+    def whiten(self, x: ArrayLike, axis: int = 0) -> Array:
+        """``F⁻¹ x`` along ``axis`` (time): the inverse of :meth:`colour`."""
+        rho = self.rho
+        if rho == 0.0:
+            return np.array(x, dtype=float)
+        taps = np.array([1.0, -2.0 * rho, rho * rho]) / self.gain
+        return lfilter(taps, [1.0], np.asarray(x, dtype=float), axis=axis)
 
 
 def decay(update: int, max_updates: int, floor: float = 0.1) -> float:
@@ -149,23 +213,36 @@ def sample_actions(
     action_std: ArrayLike,
     gamma: float,
     rng: np.random.Generator,
+    noise: ActionNoise | None = None,
+    goal_mask: ArrayLike | None = None,
 ) -> RollOuts:
-    """``n`` action-space roll-outs (eNAC): ``μ_θ(t) + ε_t`` with independent noise at every step."""
+    """``n`` action-space roll-outs (eNAC): ``μ_θ(t) + σ ε_t``, ``ε`` coloured by ``noise`` (``None``:
+    independent at every step).
+
+    ``goal_mask`` ``(6,)``: the goal dimensions eNAC is to learn; their ``goal_std`` in the roll-outs is
+    the action noise's level (the executed end pose wanders by that much around the goal), zero
+    elsewhere. The generator advances the same way whatever the colour.
+    """
     mu = np.asarray(mean_trajectory, dtype=float)
     if mu.ndim != 2 or mu.shape[1] != N_DIMS:
         raise ValueError(f"mean trajectory must have shape (N, 6), got {mu.shape}")
     std, _, scale = _levels(action_std, np.zeros(N_DIMS), gamma)
     if n < 0:
         raise ValueError(f"number of roll-outs must be non-negative, got {n}")
-    noise = rng.standard_normal((n, *mu.shape)) * (scale * std)[None, None, :]
-    zeros = np.zeros((n, N_DIMS))
+    mask = np.zeros(N_DIMS, dtype=bool) if goal_mask is None else np.asarray(goal_mask, dtype=bool)
+    if mask.shape != (N_DIMS,):
+        raise ValueError(f"goal_mask must be six booleans, got shape {mask.shape}")
+    white = rng.standard_normal((n, *mu.shape))
+    coloured = white if noise is None else noise.colour(white, axis=1)
+    level = np.broadcast_to(scale * std, (n, N_DIMS))
     return RollOuts(
         np.broadcast_to(policy.weights, (n, *policy.weights.shape)),
         np.broadcast_to(policy.goal, (n, N_DIMS)),
-        zeros,
-        zeros,
-        mu[None] + noise,
-        np.broadcast_to(scale * std, (n, N_DIMS)),
+        np.zeros((n, N_DIMS)),
+        np.where(mask[None], level, 0.0),
+        mu[None] + coloured * (scale * std)[None, None, :],
+        level,
+        0.0 if noise is None else noise.time_constant,
     )
 
 

@@ -32,6 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from avatar_station.learning.exploration import (
+    ActionNoise,
     ExplorationSettings,
     decay,
     sample_actions,
@@ -383,8 +384,12 @@ class LearningLoop:
     def _sample(self, n: int, gamma: float, mean_traj: Array) -> RollOuts:
         s = self.settings
         if self._learner.entry.explores is Exploration.ACTIONS:
-            std = s.exploration.action_std_vector()
-            return sample_actions(self._policy, mean_traj, n, std, gamma, self._rng)
+            ex = s.exploration
+            noise = ActionNoise(self.basis.dt, ex.action_time_constant)
+            goals = ex.action_goal_mask()
+            return sample_actions(
+                self._policy, mean_traj, n, ex.action_std_vector(), gamma, self._rng, noise, goals
+            )
         return sample_parameters(
             self._policy,
             n,

@@ -42,7 +42,9 @@ class RollOuts:
     action-space exploration: the mean at sampling time). ``weight_std`` and ``goal_std`` ``(B, 6)``: the
     standard deviations (weight units; metres/radians) they were drawn with, zero where not explored.
     ``trajectories`` ``(B, N, 6)`` and ``action_std`` ``(B, 6)``: only for action-space exploration (eNAC),
-    the executed trajectories and the per-step noise they carry.
+    the executed trajectories and the per-step noise they carry; ``action_time_constant`` (seconds) its
+    colour in time (``exploration.ActionNoise``; 0: independent at every step), and ``goal_std`` then
+    marks the goal dimensions eNAC learns (the noise's level there, zero elsewhere).
     """
 
     weights: Array
@@ -51,6 +53,7 @@ class RollOuts:
     goal_std: Array
     trajectories: Array | None = None
     action_std: Array | None = None
+    action_time_constant: float = 0.0
 
     def __post_init__(self) -> None:
         w = np.asarray(self.weights)
@@ -71,6 +74,10 @@ class RollOuts:
             assert self.action_std is not None  # checked just above: they go together
             std = _array(self.action_std, "action_std", (b, N_DIMS), non_negative=True)
             object.__setattr__(self, "action_std", std)
+        tau = float(self.action_time_constant)
+        if not (math.isfinite(tau) and tau >= 0):
+            raise ValueError(f"action_time_constant must be non-negative and finite, got {tau!r}")
+        object.__setattr__(self, "action_time_constant", tau)
 
     @property
     def count(self) -> int:
@@ -81,7 +88,15 @@ class RollOuts:
         i = np.asarray(index, dtype=int)
         traj = None if self.trajectories is None else self.trajectories[i]
         act = None if self.action_std is None else self.action_std[i]
-        return RollOuts(self.weights[i], self.goals[i], self.weight_std[i], self.goal_std[i], traj, act)
+        return RollOuts(
+            self.weights[i],
+            self.goals[i],
+            self.weight_std[i],
+            self.goal_std[i],
+            traj,
+            act,
+            self.action_time_constant,
+        )
 
     @staticmethod
     def concat(parts: Sequence[RollOuts]) -> RollOuts:
@@ -91,6 +106,9 @@ class RollOuts:
         has_traj = {p.trajectories is not None for p in parts}
         if len(has_traj) != 1:
             raise ValueError("cannot mix parameter-space and action-space roll-outs")
+        colours = {p.action_time_constant for p in parts}
+        if len(colours) != 1:
+            raise ValueError(f"cannot mix action noise of different time constants {sorted(colours)}")
         traj = act = None
         if has_traj.pop():
             traj = np.concatenate([p.trajectories for p in parts])
@@ -102,6 +120,7 @@ class RollOuts:
             np.concatenate([p.goal_std for p in parts]),
             traj,
             act,
+            colours.pop(),
         )
 
     def to_plain(self) -> dict[str, Any]:
@@ -114,6 +133,7 @@ class RollOuts:
         if self.trajectories is not None:
             d["trajectories"] = self.trajectories.tolist()
             d["action_std"] = self.action_std.tolist()  # type: ignore[union-attr]
+            d["action_time_constant"] = self.action_time_constant
         return d
 
     @classmethod
@@ -129,6 +149,7 @@ class RollOuts:
                 np.asarray(d["goal_std"], dtype=float).reshape(b, N_DIMS),
                 None if traj is None else np.asarray(traj, dtype=float).reshape(b, -1, N_DIMS),
                 None if traj is None else np.asarray(d["action_std"], dtype=float).reshape(b, N_DIMS),
+                float(d.get("action_time_constant", 0.0)),  # states saved before it existed: white noise
             )
         except KeyError as exc:
             raise ValueError(f"roll-out state lacks {exc.args[0]!r}") from exc
