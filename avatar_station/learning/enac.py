@@ -127,7 +127,8 @@ def enac_gradient(
 
 def _goal_dims(rollouts: RollOuts) -> NDArray[np.bool_]:
     """The goal dimensions the roll-outs explore (goal learning on there), ``(6,)``."""
-    return np.asarray((rollouts.goal_std > 0).any(axis=0) & (rollouts.action_std > 0).any(axis=0))  # type: ignore[operator]
+    assert rollouts.action_std is not None  # checked by the caller: action-space roll-outs
+    return np.asarray((rollouts.goal_std > 0).any(axis=0) & (rollouts.action_std > 0).any(axis=0))
 
 
 def enac_update(
