@@ -115,6 +115,24 @@ def test_a_tiny_sweep_writes_results_figures_and_report(
     assert err.count("done: 0 runs") == 3
 
 
+@pytest.mark.slow
+def test_enac_learns_the_cylinder_moved_y_40cm() -> None:
+    """The one committed shift where learning is needed: eNAC's cost falls on every seed and it grasps
+    within the reduced sweep's cap on some. Measured (seeds 0–4, cap 30, with a success rule that also
+    bounded the hold): the cost from 3.05 to 0.246–0.247 on all five, success on three (after 6, 15 and
+    28 updates); before its noise was coloured and it learned the goal, 0 of 3 and the cost stayed at
+    2.86–3.07."""
+    rows = []
+    with Runner(workers=2) as runner:
+        for seed in range(3):
+            row, _ = runner.run(RunSpec("shift", "arm", "cylinder", "y", 0.4, "enac", seed, 30))
+            rows.append(row)
+    for row in rows:
+        assert not row["dmp_alone_success"]
+        assert row["best_cost"] <= 0.5 * row["initial_cost"], row["costs"]
+    assert any(row["success"] for row in rows), [row["costs"] for row in rows]
+
+
 class Interrupt(Exception):
     """Raised by the test's hook to stop a sweep the way Ctrl-C does."""
 
