@@ -18,7 +18,7 @@ import pytest
 from avatar_station.experiments.cli import main
 from avatar_station.experiments.results import COLUMNS, ResultsStore
 from avatar_station.experiments.runner import Runner, execute
-from avatar_station.experiments.sweeps import REDUCED, plan
+from avatar_station.experiments.sweeps import REDUCED, RunSpec, plan
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG = b"\x89PNG\r\n\x1a\n"
