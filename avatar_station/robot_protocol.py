@@ -37,7 +37,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
-from typing import Any, Final
+from typing import Any, Final, TypeVar
 
 import msgpack
 import numpy as np
@@ -51,6 +51,7 @@ from common.sim import GraspTiming
 from common.vocabulary import STEP_KINDS
 
 Array = NDArray[np.float64]
+T = TypeVar("T")
 VERSION: Final = 1
 ROBOT_ROOT: Final = "mmt/avatar/robot"
 STATE_KEY: Final = f"{ROBOT_ROOT}/state"
@@ -227,34 +228,36 @@ def task_bodies(value: Any, support: Any, prefix: str = "") -> tuple[tuple[str, 
     return names, chosen
 
 
-def step_timing_to_plain(timing: StepTiming) -> dict[str, float]:
+def _timing_to_plain(timing: GraspTiming | StepTiming) -> dict[str, float]:
     return {k: float(v) for k, v in asdict(timing).items()}
+
+
+def _timing_from_plain(cls: type[T], data: Any, what: str) -> T:
+    """``data`` as the timing dataclass ``cls``: exactly its fields, each a finite number."""
+    if not isinstance(data, Mapping) or set(data) != {f.name for f in fields(cls)}:  # type: ignore[arg-type]
+        names = ", ".join(f.name for f in fields(cls))  # type: ignore[arg-type]
+        raise ProtocolError("bad_payload", f"{what} must be a map of exactly {names}")
+    values = {k: _number(v, f"timing.{k}") for k, v in data.items()}
+    try:
+        return cls(**values)
+    except ValueError as exc:
+        raise ProtocolError("bad_payload", str(exc)) from None
+
+
+def step_timing_to_plain(timing: StepTiming) -> dict[str, float]:
+    return _timing_to_plain(timing)
 
 
 def step_timing_from_plain(data: Any) -> StepTiming:
-    if not isinstance(data, Mapping) or set(data) != {f.name for f in fields(StepTiming)}:
-        names = ", ".join(f.name for f in fields(StepTiming))
-        raise ProtocolError("bad_payload", f"step timing must be a map of exactly {names}")
-    values = {k: _number(v, f"timing.{k}") for k, v in data.items()}
-    try:
-        return StepTiming(**values)
-    except ValueError as exc:
-        raise ProtocolError("bad_payload", str(exc)) from None
+    return _timing_from_plain(StepTiming, data, "step timing")
 
 
 def timing_to_plain(timing: GraspTiming) -> dict[str, float]:
-    return {k: float(v) for k, v in asdict(timing).items()}
+    return _timing_to_plain(timing)
 
 
 def timing_from_plain(data: Any) -> GraspTiming:
-    if not isinstance(data, Mapping) or set(data) != {f.name for f in fields(GraspTiming)}:
-        names = ", ".join(f.name for f in fields(GraspTiming))
-        raise ProtocolError("bad_payload", f"timing must be a map of exactly {names}")
-    values = {k: _number(v, f"timing.{k}") for k, v in data.items()}
-    try:
-        return GraspTiming(**values)
-    except ValueError as exc:
-        raise ProtocolError("bad_payload", str(exc)) from None
+    return _timing_from_plain(GraspTiming, data, "timing")
 
 
 def request(op: str, job: JobContext | None = None, **args: Any) -> bytes:
